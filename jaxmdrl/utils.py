@@ -1,0 +1,108 @@
+"""Small shared helpers: the one pytree-dataclass helper, errors, files, devices.
+
+Every state and config object in the package is a ``flax.struct.dataclass``
+(``dataclass`` below); static fields (sizes, variants) are declared with
+``static_field()`` so changing them recompiles and traced fields never do.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+from typing import Any
+
+import numpy as np
+from flax import struct
+
+dataclass = struct.dataclass
+field = struct.field
+
+
+def static_field(**kwargs: Any):
+    """A dataclass field that is part of the static (hashed) config, not a traced leaf."""
+    return struct.field(pytree_node=False, **kwargs)
+
+
+class UsageError(ValueError):
+    """Bad input from a user, a file or the command line.
+
+    Its message is one line that says what is wrong and how to fix it; the CLI prints
+    it and exits with status 2.
+    """
+
+
+def check(condition: bool, message: str) -> None:
+    """Raise :class:`UsageError` with ``message`` when ``condition`` is false."""
+    if not condition:
+        raise UsageError(message)
+
+
+def device_description() -> str:
+    """A human-readable name of the default JAX device, e.g. ``gpu: NVIDIA H100 80GB HBM3``."""
+    import jax
+
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        cpu = platform.processor() or platform.machine()
+        try:
+            with open("/proc/cpuinfo") as fh:
+                for line in fh:
+                    if line.startswith("model name"):
+                        cpu = line.split(":", 1)[1].strip()
+                        break
+        except OSError:
+            pass
+        return f"cpu: {os.cpu_count()} cores, {cpu}"
+    return f"{dev.platform}: {getattr(dev, 'device_kind', str(dev))}"
+
+
+def _atomic_write(path: str, write) -> None:
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz_atomic(path: str, **arrays: Any) -> None:
+    """Write ``arrays`` to ``path`` (an ``.npz``) atomically: a reader never sees half a file."""
+    _atomic_write(path, lambda fh: np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()}))
+
+
+def write_json_atomic(path: str, obj: Any) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically (NumPy scalars/arrays allowed)."""
+
+    def default(o):
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if hasattr(o, "__array__"):
+            return np.asarray(o).tolist()
+        raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+    text = json.dumps(obj, indent=2, default=default, allow_nan=True)
+    _atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def load_npz(path: str, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Load an ``.npz`` into a dict, with one-line errors for a missing file or key."""
+    check(os.path.exists(path), f"file not found: {path!r} (check the path)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            out = {k: f[k] for k in f.files}
+    except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same message
+        raise UsageError(f"cannot read {path!r} as an .npz file: {exc}") from None
+    missing = [k for k in required if k not in out]
+    check(not missing, f"{path!r} lacks array(s) {missing}; it has {sorted(out)}")
+    return out

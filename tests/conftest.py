@@ -1,0 +1,49 @@
+"""Strict JAX flags for the whole suite, and a persistent compilation cache.
+
+- ``jax_debug_key_reuse``: a PRNG key used twice in the project's own code fails the
+  test. Tests that drive a peer library which reuses keys opt out with the
+  ``allow_key_reuse`` fixture.
+- The compilation cache (``~/.cache/jaxmdrl-jax``) lets MJX programs compiled by one
+  test (or by an earlier run) be reused instead of shrinking what the tests check.
+- ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
+  ``x64``, under ``JAX_ENABLE_X64=1``.
+"""
+
+import os
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("JAXMDRL_SMALL", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+_CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
+os.makedirs(_CACHE, exist_ok=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+jax.config.update("jax_debug_key_reuse", True)
+
+
+def pytest_collection_modifyitems(config, items):
+    if os.environ.get("JAXMDRL_X64_SUBSET") == "1":
+        keep = [it for it in items if it.get_closest_marker("x64")]
+        deselected = [it for it in items if not it.get_closest_marker("x64")]
+        config.hook.pytest_deselected(items=deselected)
+        items[:] = keep
+
+
+@pytest.fixture
+def allow_key_reuse():
+    """Turn JAX's key-reuse checker off for a test that drives a peer library."""
+    prev = jax.config.jax_debug_key_reuse
+    jax.config.update("jax_debug_key_reuse", False)
+    yield
+    jax.config.update("jax_debug_key_reuse", prev)
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with 64-bit floats (for float64 reference comparisons)."""
+    with jax.enable_x64(True):
+        yield
