@@ -1,0 +1,65 @@
+"""Sharding the batch axis over 4 CPU devices gives exactly the single-device results.
+
+Runs in a subprocess because XLA_FLAGS must be set before JAX starts.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmdrl.parallel import batch_map, batch_mesh
+
+SCRIPT = textwrap.dedent(
+    """
+    import jax, jax.numpy as jnp, numpy as np
+    from jaxmdrl.parallel import batch_map, batch_mesh
+    assert len(jax.devices()) == 4, jax.devices()
+    def f(x, k):
+        # a per-element nonlinear computation with a PRNG draw per element
+        noise = jax.vmap(lambda kk: jax.random.normal(kk, (3,)))(k)
+        return jnp.tanh(x @ jnp.ones((5, 3))) * jnp.exp(-x[:, :3] ** 2) + noise, x.sum(1)
+    x = jax.random.uniform(jax.random.key(0), (10, 5))   # 10 is not a multiple of 4
+    k = jax.random.split(jax.random.key(1), 10)
+    y4, s4 = batch_map(f, "all")(x, k)
+    y1, s1 = jax.jit(f)(x, k)
+    assert batch_mesh("all").devices.size == 4
+    np.testing.assert_array_equal(np.asarray(y4), np.asarray(y1))
+    np.testing.assert_array_equal(np.asarray(s4), np.asarray(s1))
+    # replicates: vmap of a whole experiment over keys, sharded over devices
+    def experiment(key):
+        def body(c, kk):
+            return c + jax.random.uniform(kk), c
+        c, _ = jax.lax.scan(body, 0.0, jax.random.split(key, 20))
+        return c
+    keys = jax.random.split(jax.random.key(2), 8)
+    r4 = batch_map(jax.vmap(experiment), 4)(keys)
+    r1 = jax.jit(jax.vmap(experiment))(keys)
+    np.testing.assert_array_equal(np.asarray(r4), np.asarray(r1))
+    assert len(r4.sharding.device_set) == 4  # the replicate axis really was spread
+    print("OK")
+    """
+)
+
+
+def test_four_cpu_devices_match_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().endswith("OK")
+
+
+def test_single_device_is_plain_jit():
+    # with one visible device batch_mesh gives no mesh and batch_map is jax.jit(fn)
+    if len(jax.devices()) == 1:
+        assert batch_mesh("auto") is None
+    f = lambda x: jnp.sin(x) * 2.0  # noqa: E731
+    x = jnp.arange(6.0)
+    np.testing.assert_allclose(np.asarray(batch_map(f, "one")(x)), 2 * np.sin(np.arange(6.0)),
+                               rtol=1e-6)
