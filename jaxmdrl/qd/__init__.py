@@ -1,1 +1,34 @@
-"""jaxmdrl.qd"""
+"""jaxmdrl.qd: MAP-Elites with fixed-capacity archives, as pure JAX functions.
+
+- Archives: :class:`MapElitesArchive` over a :class:`GridTessellation` (arithmetic cell
+  index) or a :class:`CVTTessellation` (centroids computed once, fused nearest-centroid
+  search); :func:`archive_init`, :func:`archive_insert` (best of batch per cell, invalid
+  or rejected candidates dropped by an out-of-range scatter), :func:`archive_metrics`.
+- Variation: :func:`isoline_variation` (iso+line-DD), :func:`gaussian_mutation`,
+  :func:`uniform_genotypes`, :func:`select_uniform`.
+- Algorithm: :class:`MapElitesConfig`, :class:`MapElitesState`, :func:`map_elites_init`,
+  :func:`ask`, :func:`tell`, :func:`step` (a ``lax.scan`` body), :func:`run_chunk`,
+  :func:`make_run_chunk`.
+- Driver: :func:`run_map_elites` (chunks, progress bar, atomic checkpoints, bit-for-bit
+  resume, host-side evaluation), :func:`save_archive`, :func:`load_archive`.
+- Test function: :func:`arm` (planar arm).
+"""
+
+from jaxmdrl.qd._archive import (CVTTessellation, GridTessellation, MapElitesArchive,
+                                 archive_init, archive_insert, archive_metrics,
+                                 cvt_tessellation, grid_tessellation)
+from jaxmdrl.qd._driver import MapElitesResult, load_archive, run_map_elites, save_archive
+from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
+                                    map_elites_init, run_chunk, step, tell)
+from jaxmdrl.qd._tasks import arm
+from jaxmdrl.qd._variation import (gaussian_mutation, isoline_variation, select_uniform,
+                                   uniform_genotypes)
+
+__all__ = [
+    "CVTTessellation", "GridTessellation", "MapElitesArchive", "archive_init",
+    "archive_insert", "archive_metrics", "cvt_tessellation", "grid_tessellation",
+    "MapElitesResult", "load_archive", "run_map_elites", "save_archive",
+    "MapElitesConfig", "MapElitesState", "ask", "make_run_chunk", "map_elites_init",
+    "run_chunk", "step", "tell", "arm", "gaussian_mutation", "isoline_variation",
+    "select_uniform", "uniform_genotypes",
+]
