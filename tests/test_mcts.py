@@ -127,32 +127,42 @@ def _bfs_first_moves(start):
 
 
 def _grid_problem():
+    """State (x, y, crashed); a move into the wall or off the grid crashes (-10, terminal)."""
     wall, moves, goal = jnp.asarray(_WALL), jnp.asarray(_MOVES), jnp.asarray(_GOAL)
 
-    def step(s, a):
-        n = s + moves[a]
+    def free(s, a):
+        n = s[:2] + moves[a]
         inside = jnp.all((n >= 0) & (n < 5))
-        free = inside & ~wall[jnp.clip(n[0], 0, 4), jnp.clip(n[1], 0, 4)]
-        return jnp.where(free, n, s)
+        return inside & ~wall[jnp.clip(n[0], 0, 4), jnp.clip(n[1], 0, 4)], n
 
+    def step(s, a):
+        ok, n = free(s, a)
+        return jnp.concatenate([jnp.where(ok, n, s[:2]), (~ok).astype(s.dtype)[None]])
+
+    def safe_random(key, s):            # default policy: a random move that does not crash
+        ok = jax.vmap(lambda a: free(s, a)[0])(jnp.arange(4))
+        return jax.random.categorical(key, jnp.where(ok, 0.0, -jnp.inf))
+
+    at_goal = lambda s: jnp.all(s[:2] == goal)
     return MCTSProblem(
         propose_action=lambda key, s, k: k % 4,
         sample_outcome=lambda key, s, a: step(s, a),
-        reward=lambda s: jnp.where(jnp.all(s == goal), 100.0, 0.0),
-        is_terminal=lambda s: jnp.all(s == goal),
-        rollout_action=lambda key, s: jax.random.randint(key, (), 0, 4),
+        reward=lambda s: jnp.where(at_goal(s), 100.0, jnp.where(s[2] > 0, -10.0, 0.0)),
+        is_terminal=lambda s: at_goal(s) | (s[2] > 0),
+        rollout_action=safe_random,
     )
 
 
 def test_grid_shortest_path_first_action():
-    """Moving right runs into the wall; the tree finds the detour via y = 4 (random rollouts)."""
+    """Moving right crashes into the wall; the tree finds the detour via y = 4."""
     start = np.array([1, 2])
     best, length = _bfs_first_moves(start)
     assert best == {2} and length == 7                     # up, then round the wall
     cfg = MCTSConfig(num_simulations=1000, max_actions=4, max_outcomes=1, max_depth=12,
                      rollout_depth=15, c=5.0, b=0.0)
     prob = _grid_problem()
-    trees = jax.jit(lambda k: search_batch(k, jnp.tile(jnp.asarray(start), (4, 1)), prob, cfg))(
+    root = jnp.tile(jnp.asarray([start[0], start[1], 0]), (4, 1))
+    trees = jax.jit(lambda k: search_batch(k, root, prob, cfg))(
         jax.random.key(0))
     for b in range(4):
         st = root_stats(jax.tree.map(lambda x: x[b], trees))

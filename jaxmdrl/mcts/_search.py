@@ -221,15 +221,16 @@ def _simulate(key: jax.Array, tree: MCTSTree, problem: MCTSProblem,
         child = outs[jax.random.categorical(k_pick, logits)]
         mode = jnp.where(leaf, _LEAF,
                          jnp.where(new_action, _NEW_ACTION,
-                                   jnp.where(new_outcome, _NEW_OUTCOME, _CONTINUE)))
+                                   jnp.where(new_outcome, _NEW_OUTCOME, _CONTINUE))
+                         ).astype(jnp.int32)
         takes_action = (mode == _NEW_OUTCOME) | (mode == _CONTINUE)
         path_actions = path_actions.at[depth].set(
             jnp.where(takes_action, m, path_actions[depth]), mode="drop")
         go_down = mode == _CONTINUE
         path_nodes = path_nodes.at[depth + 1].set(
             jnp.where(go_down, child, path_nodes[depth + 1]), mode="drop")
-        s = jnp.where(go_down, child, s)
-        depth = jnp.where(go_down, depth + 1, depth)
+        s = jnp.where(go_down, child, s).astype(jnp.int32)
+        depth = jnp.where(go_down, depth + 1, depth).astype(jnp.int32)
         return s, depth, mode, path_nodes, path_actions, k
 
     path_nodes = jnp.full((L + 1,), -1, jnp.int32).at[0].set(0)
