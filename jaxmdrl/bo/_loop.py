@@ -1,0 +1,179 @@
+"""Bayesian optimisation as pure ``init`` / ``ask`` / ``tell`` / ``step`` functions.
+
+The state holds a fixed-capacity GP posterior (capacity = ``max_trials``), the best
+observation and a ``done`` flag. ``step`` on a done state returns it unchanged, so a
+whole run is one ``lax.scan`` (:func:`bo_run`) or a ``lax.while_loop`` on ``~state.done``,
+and replicates are a ``vmap`` over keys.
+
+Stopping rules (IT&E, Cully et al. Nature 2015; Limbo ``stop/``): ``max_trials``, and,
+when ``stop_ratio`` is set, stop once ``best_y >= stop_ratio * max_x mean(x)`` (the
+largest posterior mean; over the candidates, or estimated from samples in a box).
+The ratio rule assumes a positive objective, as IT&E's walking speed is.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from jaxmdrl.bo._acquisition import UCB
+from jaxmdrl.bo._optimize import Box, Candidates, argmax_box, argmax_candidates
+from jaxmdrl.gp import (FitConfig, GPParams, GPPosterior, append, condition, data_init, fit,
+                        predict_mean)
+from jaxmdrl.utils import dataclass, static_field
+
+
+@dataclass
+class BOConfig:
+    """Static settings of a BO run.
+
+    ``acquisition``: :class:`UCB`, :class:`GPUCB` or :class:`EI`; ``max_trials``: budget
+    (also the GP capacity); ``num_init``: uniformly random first trials; ``stop_ratio``:
+    IT&E's rule (None = off); ``hp_period``: refit hyper-parameters every so many trials
+    once ``num_init`` trials are in (0 = never); ``fit``: the :class:`FitConfig` used;
+    ``num_samples``, ``num_starts``, ``steps``, ``learning_rate``: the box optimiser;
+    ``output``: which GP output is the objective.
+    """
+
+    acquisition: object = static_field(default=UCB())
+    max_trials: int = static_field(default=200)
+    num_init: int = static_field(default=10)
+    stop_ratio: float | None = static_field(default=None)
+    hp_period: int = static_field(default=0)
+    fit: FitConfig = static_field(default=FitConfig(restarts=2, max_steps=50))
+    num_samples: int = static_field(default=1000)
+    num_starts: int = static_field(default=8)
+    steps: int = static_field(default=30)
+    learning_rate: float = static_field(default=0.02)
+    output: int = static_field(default=0)
+
+
+@dataclass
+class BOState:
+    """``post``: GP posterior on the trials so far; ``best_x [D]``, ``best_y []``,
+    ``best_index []`` (candidate index, -1 in a box); ``num_trials []`` int32;
+    ``max_mean []``: largest posterior mean found (stopping rule); ``done []`` bool."""
+
+    post: GPPosterior
+    best_x: jnp.ndarray
+    best_y: jnp.ndarray
+    best_index: jnp.ndarray
+    num_trials: jnp.ndarray
+    max_mean: jnp.ndarray
+    done: jnp.ndarray
+
+
+def bo_init(params: GPParams, space, config: BOConfig) -> BOState:
+    """An empty BO state for ``space`` (:class:`Box` or :class:`Candidates`)."""
+    dtype = space.lower.dtype if isinstance(space, Box) else space.points.dtype
+    data = data_init(config.max_trials, space.dim, params.num_outputs, dtype)
+    post = condition(params, data)
+    return BOState(post, jnp.zeros(space.dim, dtype), jnp.asarray(-jnp.inf, dtype),
+                   jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
+                   jnp.asarray(jnp.inf, dtype), jnp.asarray(config.max_trials <= 0))
+
+
+def bo_ask(key, state: BOState, space, config: BOConfig):
+    """Next trial: ``(x [D], index [])`` (index -1 in a box). Uniformly random during the
+    first ``num_init`` trials, then the maximiser of the acquisition."""
+    key_rand, key_acq = jax.random.split(key)
+    t = state.num_trials
+    if isinstance(space, Candidates):
+        logits = jnp.where(space.mask, 0.0, -jnp.inf)
+        i_rand = jax.random.categorical(key_rand, logits)
+        i_acq, _, _ = argmax_candidates(state.post, config.acquisition, space, state.best_y, t,
+                                        config.output)
+        idx = jnp.where(t < config.num_init, i_rand, i_acq).astype(jnp.int32)
+        return space.points[idx], idx
+    x_rand = space.lower + jax.random.uniform(key_rand, (space.dim,), space.lower.dtype) * (
+        space.upper - space.lower)
+    x_acq, _, _ = argmax_box(key_acq, state.post, config.acquisition, space, state.best_y, t,
+                             config.output, config.num_samples, config.num_starts,
+                             config.steps, config.learning_rate)
+    return jnp.where(t < config.num_init, x_rand, x_acq), jnp.asarray(-1, jnp.int32)
+
+
+def _max_mean(key, post: GPPosterior, space, config: BOConfig):
+    if isinstance(space, Candidates):
+        m = predict_mean(post, space.points)[:, config.output] + space.prior_mean
+        return jnp.max(jnp.where(space.mask, m, -jnp.inf))
+    U = jax.random.uniform(key, (config.num_samples, space.dim), space.lower.dtype)
+    pts = jnp.concatenate([space.lower + U * (space.upper - space.lower), post.data.X])
+    valid = jnp.concatenate([jnp.ones(config.num_samples, bool), post.data.mask])
+    return jnp.max(jnp.where(valid, predict_mean(post, pts)[:, config.output], -jnp.inf))
+
+
+def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
+            refit=None) -> BOState:
+    """Record trial ``x [D]`` -> ``y [E]`` (or scalar): incremental GP update, optional
+    hyper-parameter refit, best-so-far and stopping rules. A done state is unchanged.
+
+    ``refit`` (bool array) overrides the ``hp_period`` schedule; :func:`bo_run` passes
+    one computed from the loop counter so that a vmap over replicates keeps the refit a
+    real branch instead of computing it every step.
+    """
+    key_fit, key_mean = jax.random.split(key)
+    E = state.post.params.num_outputs
+    y = jnp.broadcast_to(jnp.asarray(y, state.best_y.dtype), (E,))
+    x = jnp.asarray(x, state.best_x.dtype)
+    post = append(state.post, x, y)
+    t = state.num_trials + 1
+    if config.hp_period > 0:
+        if refit is None:
+            refit = (t >= config.num_init) & ((t - config.num_init) % config.hp_period == 0)
+
+        def do_fit(p):
+            params, _ = fit(key_fit, p.params, p.data, config.fit, p.jitter)
+            return condition(params, p.data, p.jitter)
+
+        post = jax.lax.cond(refit, do_fit, lambda p: p, post)
+    yo = y[config.output]
+    better = yo > state.best_y
+    best_x = jnp.where(better, x, state.best_x)
+    best_y = jnp.where(better, yo, state.best_y)
+    best_index = jnp.where(better, jnp.asarray(index, jnp.int32), state.best_index)
+    done = t >= config.max_trials
+    if config.stop_ratio is not None:
+        max_mean = _max_mean(key_mean, post, space, config)
+        done = done | ((t >= max(config.num_init, 1)) & (best_y >= config.stop_ratio * max_mean))
+    else:
+        max_mean = state.max_mean
+    new = BOState(post, best_x, best_y, best_index, t.astype(jnp.int32), max_mean, done)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), state, new)
+
+
+def bo_step(key, state: BOState, objective: Callable, space, config: BOConfig, refit=None):
+    """One trial: ask, evaluate, tell. ``objective(x [D]) -> y`` in a :class:`Box`,
+    ``objective(index []) -> y`` over :class:`Candidates` (jittable). Returns
+    ``(state, metrics)`` with metrics ``x [D]``, ``y [E]``, ``index``, ``best_y``,
+    ``valid`` (False when the state was already done: the trial did not count)."""
+    key_ask, key_tell = jax.random.split(key)
+    x, idx = bo_ask(key_ask, state, space, config)
+    y = objective(idx) if isinstance(space, Candidates) else objective(x)
+    new = bo_tell(key_tell, state, x, y, space, config, idx, refit)
+    E = state.post.params.num_outputs
+    metrics = {"x": x, "y": jnp.broadcast_to(jnp.asarray(y, new.best_y.dtype), (E,)),
+               "index": idx, "best_y": new.best_y, "valid": ~state.done}
+    return new, metrics
+
+
+def bo_run(key, params: GPParams, objective: Callable, space, config: BOConfig,
+           num_steps: int | None = None):
+    """A whole BO run as one ``lax.scan`` of ``num_steps`` (default ``max_trials``) steps;
+    steps after ``done`` do not count. Returns ``(final state, metrics stacked [T, ...])``.
+    Jit it (``config`` and ``objective`` static) and vmap it over keys for replicates."""
+    T = config.max_trials if num_steps is None else num_steps
+    state = bo_init(params, space, config)
+    keys = jax.random.split(key, T)
+
+    def body(s, xs):
+        k, i = xs
+        refit = None
+        if config.hp_period > 0:
+            t = i + 1
+            refit = (t >= config.num_init) & ((t - config.num_init) % config.hp_period == 0)
+        return bo_step(k, s, objective, space, config, refit)
+
+    return jax.lax.scan(body, state, (keys, jnp.arange(T)))

@@ -1,0 +1,213 @@
+"""Hyper-parameter fitting: maximise the log marginal likelihood (R&W eq. 5.8).
+
+L-BFGS (``optax.lbfgs`` with its zoom line search) or Adam over the log-space leaves
+of :class:`GPParams`, from ``restarts`` starting points vmapped in one compiled call:
+the given parameters and ``restarts - 1`` log-normal perturbations of them. Outputs are
+fitted as E independent problems (vmapped) unless the mean has shared parameters
+(:class:`ParametricMean`), in which case the sum over outputs is maximised jointly.
+
+Bounds: every kernel log-parameter is held in ``[log 1e-5, log 1e5]`` (scikit-learn's
+default bounds) and the noise variance above ``min_noise`` by a quadratic hinge in the
+objective and a final clip. Optional PILCO penalty (Deisenroth 2010, ``hypCurb.m``):
+``sum(((log l - log std(x)) / log(ls_ratio))^p) + sum(((log s_f - log s_n) / log(snr))^p)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxmdrl.gp._data import GPData
+from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
+from jaxmdrl.utils import dataclass, static_field
+
+_LOG_LO = math.log(1e-5)
+_LOG_HI = math.log(1e5)
+_HINGE = 1e4
+
+
+@dataclass
+class FitConfig:
+    """Static settings of :func:`fit` (changing one recompiles).
+
+    ``optimizer``: ``"lbfgs"`` (default) or ``"adam"``; ``max_steps``: iterations per
+    start; ``tol``: stop a start when the gradient norm of the per-point objective falls
+    below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
+    ``restart_scale``: std of the log-space perturbation of the other starts;
+    ``fit_noise`` / ``fit_mean``: whether noise / mean parameters move; ``min_noise``:
+    lower bound of the noise variance (default 1e-8 in float64, 1e-6 in float32);
+    ``penalty``: add the PILCO length-scale / signal-to-noise penalty.
+    """
+
+    optimizer: str = static_field(default="lbfgs")
+    max_steps: int = static_field(default=200)
+    learning_rate: float = static_field(default=0.05)
+    tol: float = static_field(default=1e-5)
+    restarts: int = static_field(default=4)
+    restart_scale: float = static_field(default=1.0)
+    fit_noise: bool = static_field(default=True)
+    fit_mean: bool = static_field(default=True)
+    min_noise: float | None = static_field(default=None)
+    penalty: bool = static_field(default=False)
+    penalty_power: float = static_field(default=30.0)
+    ls_ratio: float = static_field(default=100.0)
+    snr: float = static_field(default=500.0)
+
+
+@dataclass
+class FitInfo:
+    """``lml [E]``: log marginal likelihood of the returned parameters; ``objective [R, E]``
+    or ``[R]``: final objective (negative LML per point, plus penalties) of every start;
+    ``steps``: iterations used by every start."""
+
+    lml: jnp.ndarray
+    objective: jnp.ndarray
+    steps: jnp.ndarray
+
+
+def _min_noise(config: FitConfig, dtype) -> float:
+    if config.min_noise is not None:
+        return float(config.min_noise)
+    return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-6
+
+
+def pilco_penalty(params: GPParams, x_std, power=30.0, ls_ratio=100.0, snr=500.0):
+    """PILCO's ``hypCurb`` penalty, summed over outputs and stationary kernel parts.
+
+    ``x_std [D]``: standard deviation of the inputs. Length-scales far from ``x_std``
+    (beyond a factor ``ls_ratio``) and signal-to-noise ratios ``s_f / s_n`` beyond ``snr``
+    are penalised steeply (``power`` 30)."""
+    total = 0.0
+    log_sn = 0.5 * params.log_noise  # [E]
+    for log_ls, log_var in params.kernel.stationary_parts():
+        total = total + jnp.sum(((log_ls - jnp.log(x_std)) / math.log(ls_ratio)) ** power)
+        total = total + jnp.sum(((0.5 * log_var - log_sn) / math.log(snr)) ** power)
+    return total
+
+
+def _hinge(a, lo, hi):
+    return jnp.sum(jnp.maximum(a - hi, 0.0) ** 2 + jnp.maximum(lo - a, 0.0) ** 2)
+
+
+def _clip(params: GPParams, log_noise_lo) -> GPParams:
+    kernel = jax.tree_util.tree_map(lambda a: jnp.clip(a, _LOG_LO, _LOG_HI), params.kernel)
+    return GPParams(kernel, params.mean, jnp.clip(params.log_noise, log_noise_lo, _LOG_HI))
+
+
+def _perturb(key, params: GPParams, config: FitConfig) -> GPParams:
+    """``[R, ...]`` starts: the given parameters, then log-normal perturbations."""
+    R = config.restarts
+    key_kernel, key_noise = jax.random.split(key)
+    leaves, treedef = jax.tree_util.tree_flatten(params.kernel)
+    keys = jax.random.split(key_kernel, max(len(leaves), 1))
+    new = []
+    for k, a in zip(keys, leaves):
+        eps = config.restart_scale * jax.random.normal(k, (R,) + a.shape, a.dtype)
+        new.append(a[None] + eps.at[0].set(0.0))
+    kernel = jax.tree_util.tree_unflatten(treedef, new)
+    ln = params.log_noise
+    if config.fit_noise:
+        eps = config.restart_scale * jax.random.normal(key_noise, (R,) + ln.shape, ln.dtype)
+        log_noise = ln[None] + eps.at[0].set(0.0)
+    else:
+        log_noise = jnp.broadcast_to(ln, (R,) + ln.shape)
+    mean = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (R,) + a.shape), params.mean)
+    return GPParams(kernel, mean, log_noise)
+
+
+def _minimise(objective, p0, config: FitConfig):
+    """Minimise ``objective`` from ``p0``; returns (params, final value, steps)."""
+    if config.optimizer == "adam":
+        opt = optax.adam(config.learning_rate)
+        vg = jax.value_and_grad(objective)
+
+        def step(carry, _):
+            p, s = carry
+            v, g = vg(p)
+            u, s = opt.update(g, s, p)
+            return (optax.apply_updates(p, u), s), v
+
+        (p, _), _ = jax.lax.scan(step, (p0, opt.init(p0)), None, length=config.max_steps)
+        return p, objective(p), jnp.asarray(config.max_steps)
+    if config.optimizer != "lbfgs":
+        raise ValueError(f"unknown optimizer {config.optimizer!r}; use 'lbfgs' or 'adam'")
+    opt = optax.lbfgs()
+    vg = optax.value_and_grad_from_state(objective)
+
+    def cond(carry):
+        _, _, i, gnorm = carry
+        return (i < config.max_steps) & (gnorm > config.tol)
+
+    def body(carry):
+        p, s, i, _ = carry
+        v, g = vg(p, state=s)
+        u, s = opt.update(g, s, p, value=v, grad=g, value_fn=objective)
+        return optax.apply_updates(p, u), s, i + 1, optax.tree_utils.tree_norm(g)
+
+    inf = jnp.asarray(jnp.inf, jax.tree_util.tree_leaves(p0)[0].dtype)
+    p, _, steps, _ = jax.lax.while_loop(cond, body, (p0, opt.init(p0), jnp.asarray(0), inf))
+    return p, objective(p), steps
+
+
+def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
+        jitter: float | None = None) -> tuple[GPParams, FitInfo]:
+    """Fit ``params`` to ``data`` by maximising the log marginal likelihood.
+
+    ``key`` draws the restart perturbations. Returns the best start's parameters (per
+    output when outputs are independent) and a :class:`FitInfo`. Pure and jittable
+    (``config`` is static); vmap it over keys for replicates.
+    """
+    dtype = data.X.dtype
+    jitter = _jitter(jitter, dtype)
+    log_noise_lo = math.log(_min_noise(config, dtype))
+    X, mask = _masked_inputs(data)
+    n = jnp.maximum(data.count, 1).astype(dtype)
+    ymean = data_mean(data)
+    Yres = jnp.where(mask[:, None], data.Y - params.mean.fixed(X, ymean), 0.0)  # [C, E]
+    x_std = jnp.sqrt(jnp.sum(jnp.where(mask[:, None], (X - jnp.sum(X, 0) / n) ** 2, 0.0), 0) / n)
+    x_std = jnp.maximum(x_std, 1e-6)
+    E = params.num_outputs
+
+    def objective_for(Ysub):
+        def objective(p: GPParams):
+            if not config.fit_noise:
+                p = GPParams(p.kernel, p.mean, jax.lax.stop_gradient(p.log_noise))
+            if not config.fit_mean:
+                p = GPParams(p.kernel, jax.lax.stop_gradient(p.mean), p.log_noise)
+            R = jnp.where(mask[:, None], Ysub - p.mean.trainable(X, Ysub.shape[1]), 0.0)
+            lml = _lml_outputs(p, X, R, mask, data.count, jitter)
+            val = -jnp.sum(lml)
+            if config.penalty:
+                val = val + pilco_penalty(p, x_std, config.penalty_power, config.ls_ratio,
+                                          config.snr)
+            val = val + _HINGE * sum(_hinge(a, _LOG_LO, _LOG_HI)
+                                     for a in jax.tree_util.tree_leaves(p.kernel))
+            val = val + _HINGE * _hinge(p.log_noise, log_noise_lo, _LOG_HI)
+            val = val / n
+            return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))
+        return objective
+
+    starts = _perturb(key, params, config)  # leaves [R, ...]
+    if params.mean.shared:
+        obj = objective_for(Yres)
+        p, vals, steps = jax.vmap(lambda p0: _minimise(obj, p0, config))(starts)
+        best = jnp.argmin(vals)
+        out = jax.tree_util.tree_map(lambda a: a[best], p)
+    else:
+        def solve(p0_e, y_e):  # one output, leaves with a leading axis of size 1
+            p0_e = jax.tree_util.tree_map(lambda a: a[None], p0_e)
+            p, v, s = _minimise(objective_for(y_e[:, None]), p0_e, config)
+            return jax.tree_util.tree_map(lambda a: a[0], p), v, s
+
+        # vmap over restarts (axis 0 of every leaf) and outputs (axis 1; data column e).
+        per_output = jax.vmap(solve, in_axes=(0, 1))
+        p, vals, steps = jax.vmap(per_output, in_axes=(0, None))(starts, Yres)  # [R, E]
+        best = jnp.argmin(vals, axis=0)  # [E]
+        out = jax.tree_util.tree_map(lambda a: a[best, jnp.arange(E)], p)
+    out = _clip(out, log_noise_lo)
+    R = jnp.where(mask[:, None], Yres - out.mean.trainable(X, E), 0.0)
+    lml = _lml_outputs(out, X, R, mask, data.count, jitter)
+    return out, FitInfo(lml, vals, steps)
