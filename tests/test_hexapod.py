@@ -1,0 +1,245 @@
+"""jaxmdrl.envs.hexapod and jaxmdrl.envs.backends.
+
+MJX on a CPU compiles slowly (~30 s), so every MJX comparison shares one compiled program
+(episode 5 s, batch 8, one damage per rollout), cached on the module-level rollout spec.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxmdrl.envs import backends
+from jaxmdrl.envs import hexapod as H
+from jaxmdrl.utils import UsageError
+
+# ----------------------------------------------------------------------------------------------
+# the controller against a float64 loop transcription of the IT&E description
+
+
+def _signal_reference(amplitude, phase, duty):
+    """Square wave -> circular Gaussian smoothing (half-width 10, sigma 3) -> phase shift."""
+    n = 100
+    up = int(n * duty)
+    square = [amplitude if i < up else -amplitude for i in range(n)]
+    half, sigma = 10, 3.0
+    kernel = [math.exp(-((i - half) ** 2) / (2 * sigma * sigma)) for i in range(2 * half + 1)]
+    total = sum(kernel)
+    smooth = []
+    for i in range(n):
+        acc = 0.0
+        for o in range(-half, half + 1):
+            acc += square[(i + o) % n] * kernel[o + half]
+        smooth.append(acc / total)
+    start = int(math.floor(n * phase))
+    return np.array([smooth[(k + start) % n] for k in range(n)])
+
+
+@pytest.mark.x64
+def test_controller_matches_loop_reference():
+    rng = np.random.default_rng(0)
+    g = rng.uniform(size=(3, 36))
+    g[0, :3] = (1.0, 0.0, 1.0)     # always up
+    g[0, 3:6] = (0.5, 0.99, 0.0)   # always down, phase at the edge
+    g[1, ::3] = 0.0                # zero amplitude everywhere
+    g[2, 2] = 0.25                 # duty exactly 25 samples
+    dt = float(H.load_model().opt.timestep)
+    T = 140
+    ctrl = np.asarray(H.controls(jnp.asarray(g), T))          # [3, T, 18]
+    for b in range(3):
+        for leg in range(6):
+            s1 = _signal_reference(*g[b, 6 * leg:6 * leg + 3])
+            s2 = _signal_reference(*g[b, 6 * leg + 3:6 * leg + 6])
+            for t in range(T):
+                k = int(math.floor(t * dt * 100 + 1e-9)) % 100
+                want = (math.pi / 8 * s1[k], math.pi / 4 * s2[k], -math.pi / 4 * s2[k])
+                np.testing.assert_allclose(ctrl[b, t, 3 * leg:3 * leg + 3], want, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# the model
+
+
+def test_model_matches_pexod_numbers():
+    m = H.load_model()
+    assert m.nu == 18 and m.njnt == 19 and m.nv == 24
+    assert abs(m.body_mass.sum() - 2.495) < 1e-9                 # pexod URDF total
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso")
+    np.testing.assert_allclose(2 * m.geom_size[torso], [0.24, 0.2, 0.04])
+    hinge = m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE
+    ranges = m.jnt_range[hinge]
+    np.testing.assert_allclose(np.abs(ranges[0::3]), math.pi / 2, rtol=1e-6)   # hips
+    np.testing.assert_allclose(np.abs(ranges[1::3]), math.pi / 4, rtol=1e-6)
+    np.testing.assert_allclose(np.abs(ranges[2::3]), math.pi / 4, rtol=1e-6)
+    # link lengths: coxa 0.06, femur 0.085, knee-to-sole 0.14
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for leg in range(6):
+        bid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{n}{leg}")  # noqa
+        coxa, femur, tibia = d.xpos[bid("coxa")], d.xpos[bid("femur")], d.xpos[bid("tibia")]
+        foot = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"foot{leg}")]
+        assert abs(np.linalg.norm(femur - coxa) - 0.06) < 1e-9
+        assert abs(np.linalg.norm(tibia - femur) - 0.085) < 1e-9
+        assert abs(tibia[2] - (foot[2] - H.FOOT_RADIUS) - 0.14) < 1e-9
+    # contacts only through the explicit pairs (6 feet + torso against the floor)
+    assert m.npair == 7 and not m.geom_contype.any() and not m.geom_conaffinity.any()
+
+
+# ----------------------------------------------------------------------------------------------
+# stability (native backend, full 5-s episodes)
+
+
+def test_standing_robot_stays_upright_and_still():
+    g = np.zeros((1, 36))
+    g[0, 2::3] = 0.5                     # zero amplitude: every target is 0 rad
+    o = H.evaluate_outcome(g, backend="native")
+    assert bool(o.valid[0])
+    assert float(jnp.max(jnp.abs(o.xy))) < 0.02          # settles, does not wander [m]
+    assert abs(float(o.yaw[0])) < 0.01
+    assert float(jnp.min(o.duty)) > 0.95                  # all six feet on the ground
+
+
+def test_random_gaits_are_mostly_valid():
+    g = H.random_genotypes(jax.random.key(7), 64)
+    o = H.evaluate_outcome(g, backend="native")
+    assert float(jnp.mean(o.valid)) >= 0.9
+    # sanity of the outcomes of valid gaits
+    v = np.asarray(o.valid)
+    assert np.all(np.abs(np.asarray(o.xy)[v]) < 2.0)
+    assert np.all((np.asarray(o.duty) >= 0) & (np.asarray(o.duty) <= 1))
+    assert np.std(np.asarray(o.forward)[v]) > 0.05        # gaits differ
+
+
+# ----------------------------------------------------------------------------------------------
+# MJX vs native
+
+
+@pytest.fixture(scope="module")
+def damaged_batch():
+    names = ["none", "leg-0", "short-2", "lock-4", "weak-7", "leg-5", "none", "leg-3"]
+    g = np.asarray(H.random_genotypes(jax.random.key(11), len(names)))
+    dmg = H.stack_damages([H.damage_from_name(n) for n in names])
+    native = H.evaluate_outcome(g, dmg, backend="native")
+    mjx = H.evaluate_outcome(g, dmg, backend="mjx")
+    return g, dmg, native, mjx
+
+
+def test_backends_agree(damaged_batch):
+    """Tolerance: MJX runs in float32, MuJoCo C in float64, and legged contact amplifies the
+    difference over 5 s; the gaits are deterministic, so we require |dx|, |dy| <= 1 cm and
+    |d duty| <= 0.02 (7 of 333 steps) for at least 7 of the 8 rollouts, and <= 5 cm / 0.1 for
+    every one; validity must match exactly."""
+    _, _, a, b = damaged_batch
+    dxy = np.max(np.abs(np.asarray(a.xy, np.float64) - np.asarray(b.xy)), axis=1)
+    dduty = np.max(np.abs(np.asarray(a.duty, np.float64) - np.asarray(b.duty)), axis=1)
+    assert np.array_equal(np.asarray(a.valid), np.asarray(b.valid))
+    assert np.sum(dxy <= 0.01) >= 7 and np.all(dxy <= 0.05), dxy
+    assert np.sum(dduty <= 0.02) >= 7 and np.all(dduty <= 0.1), dduty
+    dyaw = np.abs(np.angle(np.exp(1j * (np.asarray(a.yaw, np.float64) - np.asarray(b.yaw)))))
+    assert np.sum(dyaw <= 0.02) >= 7
+
+
+def test_damages_change_the_gait_as_named(damaged_batch):
+    _, _, o, _ = damaged_batch
+    duty = np.asarray(o.duty)
+    assert duty[1, 0] == 0 and duty[5, 5] == 0 and duty[7, 3] == 0    # removed legs
+    # a tibia halved to 7 cm reaches the floor only when the torso tilts onto that side
+    assert duty[2, 2] < 0.1
+
+
+def test_locked_joint_is_held_at_zero():
+    spec = H.rollout_spec(H.HexapodConfig(episode_s=2.0))
+    g = H.tripod_genotype()[None]
+    ctrl = np.asarray(H.controls(jnp.asarray(g), spec.nstep))[0]
+    q = {}
+    for name, dmg in (("intact", H.intact()), ("locked", H.lock_joint(4))):
+        m = backends.edited_model(spec, dmg)
+        d = mujoco.MjData(m)
+        d.qpos[:] = spec.initial_state()[0]
+        qs = []
+        for t in range(spec.nstep):
+            d.ctrl[:] = ctrl[t]
+            mujoco.mj_step(m, d)
+            qs.append(d.qpos[7 + 4])   # joint 4 = knee of leg 1
+        q[name] = np.abs(np.array(qs))
+    assert q["intact"].max() > 0.5
+    assert q["locked"].max() < 0.05   # soft limit constraint (solref 0.03 s): ~2 deg of give
+
+
+def test_damage_edits_are_exact_and_vmap():
+    m = H.load_model()
+    fields = {k: jnp.asarray(getattr(m, k)) for k in H.EDIT_FIELDS}
+    damages = [H.intact(), H.remove_leg(2), H.shorten_leg(1, 0.5), H.weaken_joint(5, 0.25),
+               H.lock_joint(9)]
+    batched = jax.vmap(H.apply_damage, in_axes=(None, 0))(fields, H.stack_damages(damages))
+    for i, dmg in enumerate(damages):
+        one = H.apply_damage(fields, dmg)
+        for k in H.EDIT_FIELDS:
+            np.testing.assert_array_equal(np.asarray(batched[k][i]), np.asarray(one[k]))
+    rm = jax.tree.map(lambda x: x[1], batched)
+    leg_mass = 0.02 + 0.184 + 0.04
+    assert abs(float(rm["body_mass"].sum()) - (2.495 - leg_mass * (1 - 1e-4))) < 1e-5
+    sh = jax.tree.map(lambda x: x[2], batched)
+    foot1 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "foot1")
+    # new knee-to-sole length = 0.14 * 0.5 = 0.07 m -> foot centre at 0.07 - 0.025 = 0.045 m
+    assert abs(-float(sh["geom_pos"][foot1, 2]) - 0.045) < 1e-6
+    wk = jax.tree.map(lambda x: x[3], batched)
+    assert abs(float(wk["actuator_gainprm"][5, 0]) - 0.25 * 30) < 1e-5
+    assert abs(float(wk["actuator_biasprm"][5, 2]) - 0.25 * -1.5) < 1e-6
+    lk = jax.tree.map(lambda x: x[4], batched)
+    np.testing.assert_array_equal(np.asarray(lk["actuator_ctrlrange"][9]), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(lk["jnt_range"][1 + 9]), [0.0, 0.0])  # 0 = free
+    np.testing.assert_array_equal(np.asarray(lk["jnt_range"][1 + 8]),
+                                  np.asarray(m.jnt_range[9], np.float32))
+
+
+# ----------------------------------------------------------------------------------------------
+# outcomes, validity and the public interface
+
+
+def _features(x, y, yaw, up_min=1.0, nonfinite=False):
+    B = len(x)
+    return {"pose": jnp.stack([jnp.asarray(x), jnp.asarray(y), jnp.asarray(yaw)], -1),
+            "contact": jnp.full((B, 6), 0.5), "up_min": jnp.full((B,), up_min),
+            "nonfinite": jnp.full((B,), nonfinite)}
+
+
+@pytest.mark.x64
+def test_arc_criterion_is_zero_on_the_arc(x64):
+    # circle of radius R tangent to +x at the origin: after turning by phi the robot is at
+    # (R sin phi, R (1 - cos phi)) heading phi; the RTE criterion is then 0.
+    R, phi = 0.8, np.array([0.3, -1.0, 2.0])
+    x, y = R * np.sin(phi), R * (1 - np.cos(phi))
+    o = H._outcome(H.HexapodConfig(), _features(x, y, phi), H.stack_damages([H.intact()] * 3))
+    np.testing.assert_allclose(np.asarray(o.arc), 0.0, atol=1e-9)
+    # heading off the tangent by 0.2 rad -> -0.2
+    o = H._outcome(H.HexapodConfig(), _features(x, y, phi + 0.2), H.stack_damages([H.intact()] * 3))
+    np.testing.assert_allclose(np.asarray(o.arc), -0.2, atol=1e-9)
+
+
+def test_flipped_or_nonfinite_is_invalid():
+    f = _features([0.1, 0.1, 0.1], [0.0] * 3, [0.0] * 3)
+    f["up_min"] = jnp.asarray([0.5, -0.2, 1.0])       # tilt 60 deg, flipped, upright
+    f["nonfinite"] = jnp.asarray([False, False, True])
+    o = H._outcome(H.HexapodConfig(), f, H.intact())
+    np.testing.assert_array_equal(np.asarray(o.valid), [True, False, False])
+
+
+def test_evaluate_interface(damaged_batch):
+    g, dmg, o, _ = damaged_batch
+    fit, desc, valid = H.evaluate(g, dmg, backend="native", task="duty")
+    np.testing.assert_array_equal(np.asarray(fit), np.asarray(o.forward))
+    np.testing.assert_array_equal(np.asarray(desc), np.asarray(o.duty))
+    fit, desc, valid = H.evaluate(g[:2], "leg-0", backend="native", episode_s=3.0, task="xy")
+    assert desc.shape == (2, 2) and bool(jnp.all(fit <= 0))
+    with pytest.raises(UsageError):
+        H.evaluate(np.zeros((3, 35)))
+    with pytest.raises(UsageError):
+        H.damage_from_name("leg-9")
+    with pytest.raises(UsageError):
+        H.evaluate(g, backend="gpu")
+    assert backends.resolve_backend("auto") == ("native" if jax.default_backend() == "cpu"
+                                                else "mjx")
