@@ -2,8 +2,8 @@
 checkpoint (archive, state, key, metric history) after every chunk, bit-for-bit resume,
 and a host-evaluation path (ask in jit, evaluate on the host, tell in jit).
 
-Determinism: chunk j draws ``key, key_chunk = split(key)`` and iteration i of the chunk
-uses ``split(key_chunk, n)[i]``; the checkpoint stores the carried ``key`` and the chunk
+Determinism: chunk j draws ``key, key_chunk = split(key)`` and the chunk's iterations
+use the successive ``sub`` of ``key_chunk, sub = split(key_chunk)``; the checkpoint stores the carried ``key`` and the chunk
 size, so a resumed run replays exactly the keys of the run that was never stopped.
 """
 
@@ -184,17 +184,25 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
         ask_fn = jax.jit(lambda k, s: ask(k, s, config))
         tell_fn = jax.jit(lambda s, g, f, d, v: tell(s, g, f, d, v, config))
 
-        def chunk_fn(keys, state):
+        split = jax.jit(jax.random.split)
+
+        def chunk_fn(key, state, n):
             ms = []
-            for i in range(keys.shape[0]):
-                genotypes = ask_fn(keys[i], state)
+            for _ in range(n):
+                key, key_step = split(key)
+                genotypes = ask_fn(key_step, state)
                 fitness, descriptors, valid = evaluate(np.asarray(genotypes))
                 state, m = tell_fn(state, genotypes, jnp.asarray(fitness),
                                    jnp.asarray(descriptors), jnp.asarray(valid, bool))
                 ms.append(m)
             return state, jax.tree.map(lambda *x: jnp.stack(x), *ms)
     else:
-        chunk_fn = make_run_chunk(config, evaluate)
+        compiled = {}
+
+        def chunk_fn(key, state, n):
+            if n not in compiled:  # the last chunk may be shorter: one more compile
+                compiled[n] = make_run_chunk(config, evaluate, n)
+            return compiled[n](key, state)
 
     from tqdm.auto import tqdm
 
@@ -207,7 +215,7 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
                 break
             n = min(chunk, iterations - done)
             key, key_chunk = jax.random.split(key)
-            state, m = chunk_fn(jax.random.split(key_chunk, n), state)
+            state, m = chunk_fn(key_chunk, state, n)
             m = jax.device_get(m)
             for name in METRICS:
                 history[name][done:done + n] = np.asarray(m[name], np.float64)

@@ -80,22 +80,20 @@ def ask(key: jax.Array, state: MapElitesState, config: MapElitesConfig) -> jax.A
     key_init, key_select, key_vary = jax.random.split(key, 3)
     filled = archive.filled
 
-    def random(_):
-        return uniform_genotypes(key_init, b, d, config.low, config.high, dtype)
-
-    def vary(_):
-        if config.variation == "isoline":
-            parents = select_uniform(key_select, filled, (2, b))
-            return isoline_variation(key_vary, archive.genotypes[parents[0]],
+    random = uniform_genotypes(key_init, b, d, config.low, config.high, dtype)
+    if config.variation == "isoline":
+        parents = select_uniform(key_select, filled, (2, b))
+        children = isoline_variation(key_vary, archive.genotypes[parents[0]],
                                      archive.genotypes[parents[1]], config.iso_sigma,
                                      config.line_sigma, config.low, config.high)
+    else:
         parents = select_uniform(key_select, filled, (b,))
-        return gaussian_mutation(key_vary, archive.genotypes[parents], config.sigma,
-                                 config.low, config.high)
-
-    # a cond, not a where: only one branch runs (random numbers dominate the CPU cost)
+        children = gaussian_mutation(key_vary, archive.genotypes[parents], config.sigma,
+                                     config.low, config.high)
+    # a select, not a cond: vmap over seeds turns a cond into a select anyway, and with
+    # the counter-based generator both batches cost a few microseconds
     use_random = (state.iteration < config.init_batches) | ~jnp.any(filled)
-    return jax.lax.cond(use_random, random, vary, None)
+    return jnp.where(use_random, random, children)
 
 
 def tell(state: MapElitesState, genotypes: jax.Array, fitness: jax.Array,
@@ -119,16 +117,27 @@ def step(state: MapElitesState, key: jax.Array, config: MapElitesConfig,
     return tell(state, genotypes, fitness, descriptors, valid, config)
 
 
-def run_chunk(keys: jax.Array, state: MapElitesState, config: MapElitesConfig,
-              evaluate: Evaluate):
-    """K iterations as one ``lax.scan``: ``keys [K]`` (one per iteration); returns
-    ``(state, metrics)`` with each metric stacked ``[K]``. Jit with ``config`` and
-    ``evaluate`` static (see :func:`make_run_chunk`)."""
-    return jax.lax.scan(lambda s, k: step(s, k, config, evaluate), state, keys)
+def run_chunk(key: jax.Array, state: MapElitesState, config: MapElitesConfig,
+              evaluate: Evaluate, num_iterations: int):
+    """``num_iterations`` (K, static) iterations as one ``lax.scan``; returns ``(state,
+    metrics)`` with each metric stacked ``[K]``.
+
+    The key is carried: iteration i uses ``sub`` of ``key, sub = split(key)`` (so a
+    host loop can replay the same keys, and ``vmap`` over keys runs replicates).
+    """
+    def body(carry, _):
+        state, key = carry
+        key, key_step = jax.random.split(key)
+        state, metrics = step(state, key_step, config, evaluate)
+        return (state, key), metrics
+
+    (state, _), metrics = jax.lax.scan(body, (state, key), None, length=num_iterations)
+    return state, metrics
 
 
-def make_run_chunk(config: MapElitesConfig, evaluate: Evaluate, donate: bool = True):
-    """``jit(run_chunk)`` with ``config`` and ``evaluate`` bound; the state is donated
-    (updated in place) unless ``donate=False``."""
-    fn = lambda keys, state: run_chunk(keys, state, config, evaluate)  # noqa: E731
+def make_run_chunk(config: MapElitesConfig, evaluate: Evaluate, num_iterations: int,
+                   donate: bool = True):
+    """``jit(run_chunk)`` as ``fn(key, state)`` with ``config``, ``evaluate`` and K bound;
+    the state is donated (updated in place) unless ``donate=False``."""
+    fn = lambda key, state: run_chunk(key, state, config, evaluate, num_iterations)  # noqa
     return jax.jit(fn, donate_argnums=(1,) if donate else ())

@@ -13,8 +13,10 @@ import jax.numpy as jnp
 
 def uniform_genotypes(key: jax.Array, batch_size: int, genotype_dim: int, low=0.0, high=1.0,
                       dtype=jnp.float32) -> jax.Array:
-    """``[B, D]`` genotypes drawn uniformly in the box ``[low, high]``."""
-    return jax.random.uniform(key, (batch_size, genotype_dim), dtype, minval=low, maxval=high)
+    """``[B, D]`` genotypes drawn uniformly in the box ``[low, high]`` (24-bit uniforms
+    from :func:`fast_bits`)."""
+    u = (fast_bits(key, (batch_size, genotype_dim)) >> 8).astype(jnp.float32) * 2.0**-24
+    return (low + (high - low) * u).astype(dtype)
 
 
 def _triple32(x: jax.Array) -> jax.Array:

@@ -1,0 +1,196 @@
+"""MAP-Elites: the core loop (archive insertion + variation on the cheap planar arm)
+against pyribs and QDax, and the hexapod evaluation throughput rows.
+
+Arm task (same for all three libraries): D = 10 joints, genotypes in [0, 1], fitness
+-var(angles), descriptor = end effector in [0, 1]^2, a 100 x 100 grid, iso+line-DD with
+iso_sigma 0.01 / line_sigma 0.2, batch 1024, a first batch of uniform random genotypes.
+Rows: evaluations/s (ours / peer, higher is better) and the coverage reached on the
+same budget (best reachable coverage on this task is ~0.80).
+
+    python bench/map_elites.py [--quick] [--json PATH] [--devices all]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from functools import partial
+
+from _common import Recorder, parser, time_compiled
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmdrl import qd
+
+D, GRID, ISO, LINE = 10, (100, 100), 0.01, 0.2
+
+
+def arm_numpy(x: np.ndarray):
+    """The same arm as :func:`jaxmdrl.qd.arm`, in NumPy (for pyribs)."""
+    theta = 2.0 * np.pi * (x - 0.5)
+    angle = np.cumsum(theta, axis=-1)
+    pos = np.stack([np.cos(angle).sum(-1), np.sin(angle).sum(-1)], -1) / x.shape[-1]
+    return -np.var(theta, axis=-1), 0.5 * pos + 0.5
+
+
+def ours(batch: int, evals: int, seed: int = 0):
+    tess = qd.grid_tessellation(GRID, 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=batch, iso_sigma=ISO, line_sigma=LINE)
+    state = qd.map_elites_init(tess, D)
+    iters = max(1, evals // batch)
+    fn = qd.make_run_chunk(config, qd.arm, iters, donate=False)
+    keys = jax.random.key(seed)
+    compile_s, run_s, (final, metrics) = time_compiled(fn, keys, state, repeats=3)
+    t0 = time.process_time()
+    jax.block_until_ready(fn(keys, state))
+    cpu_s = time.process_time() - t0
+    return {"evals_per_s": iters * batch / run_s, "compile_s": compile_s,
+            "evals_per_cpu_s": iters * batch / cpu_s,
+            "coverage": float(metrics["coverage"][-1]), "evals": iters * batch}
+
+
+def ribs_run(batch: int, evals: int, seed: int = 0, repeats: int = 3):
+    from ribs.archives import GridArchive
+    from ribs.emitters import IsoLineEmitter
+    from ribs.schedulers import Scheduler
+
+    rates, cov = [], None
+    iters = max(1, evals // batch)
+    for r in range(repeats):
+        rng = np.random.default_rng(seed + r)
+        archive = GridArchive(solution_dim=D, dims=GRID, ranges=[(0.0, 1.0)] * 2, seed=seed + r)
+        emitter = IsoLineEmitter(archive, iso_sigma=ISO, line_sigma=LINE,
+                                 initial_solutions=rng.uniform(0, 1, (batch, D)),
+                                 bounds=[(0.0, 1.0)] * D, batch_size=batch, seed=seed + r)
+        scheduler = Scheduler(archive, [emitter])
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            sols = scheduler.ask()
+            obj, meas = arm_numpy(sols)
+            scheduler.tell(obj, meas)
+        rates.append(iters * batch / (time.perf_counter() - t0))
+        cov = float(archive.stats.coverage)
+    return {"evals_per_s": float(np.median(rates)), "coverage": cov, "evals": iters * batch}
+
+
+def qdax_run(batch: int, evals: int, seed: int = 0):
+    """QDax's MAPElites (brute-force nearest-centroid insertion), jitted scan."""
+    try:
+        from qdax.core.containers.mapelites_repertoire import compute_euclidean_centroids
+        from qdax.core.emitters.mutation_operators import isoline_variation
+        from qdax.core.emitters.standard_emitters import MixingEmitter
+        from qdax.core.map_elites import MAPElites
+        from qdax.utils.metrics import default_qd_metrics
+    except Exception as exc:  # noqa: BLE001 - report why the peer is missing
+        return {"error": f"qdax unavailable: {type(exc).__name__}: {exc}"}
+    import qdax
+
+    prev = jax.config.jax_debug_key_reuse
+    jax.config.update("jax_debug_key_reuse", False)
+    try:
+        centroids = compute_euclidean_centroids(grid_shape=GRID, minval=0.0, maxval=1.0)
+        emitter = MixingEmitter(mutation_fn=lambda x, k: x,
+                                variation_fn=partial(isoline_variation, iso_sigma=ISO,
+                                                     line_sigma=LINE, minval=0.0, maxval=1.0),
+                                variation_percentage=1.0, batch_size=batch)
+
+        def scoring(genotypes, key):
+            f, d, _ = qd.arm(genotypes)
+            return f, d, {}
+
+        me = MAPElites(scoring_function=scoring, emitter=emitter,
+                       metrics_function=partial(default_qd_metrics, qd_offset=0.0))
+        key_init, key_g, key_run = jax.random.split(jax.random.key(seed), 3)
+        init = jax.random.uniform(key_g, (batch, D))
+        repertoire, emitter_state, _ = me.init(init, centroids, key_init)
+        iters = max(1, evals // batch - 1)
+
+        @jax.jit
+        def run(repertoire, emitter_state, key):
+            (rep, es, _), m = jax.lax.scan(me.scan_update, (repertoire, emitter_state, key),
+                                           None, length=iters)
+            return rep, m
+
+        compile_s, run_s, (rep, m) = time_compiled(run, repertoire, emitter_state, key_run,
+                                                   repeats=1)
+        cov = float(m["coverage"][-1]) / 100.0
+    except Exception as exc:  # noqa: BLE001
+        return {"error": f"qdax {getattr(qdax, '__version__', '?')} failed with jax "
+                         f"{jax.__version__}: {type(exc).__name__}: {exc}"[:300]}
+    finally:
+        jax.config.update("jax_debug_key_reuse", prev)
+    return {"evals_per_s": iters * batch / run_s, "compile_s": compile_s, "coverage": cov,
+            "evals": iters * batch, "version": getattr(qdax, "__version__", None)}
+
+
+def hexapod_rows(rec: Recorder, quick: bool) -> None:
+    path = os.path.join(os.path.dirname(__file__), "hexapod_throughput.py")
+    if not os.path.exists(path):
+        print("  (bench/hexapod_throughput.py not there: no hexapod rows)")
+        return
+    sys.path.insert(0, os.path.dirname(__file__))
+    from hexapod_throughput import run_throughput  # owned by the hexapod env
+
+    run_throughput(rec, quick)
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--devices", default="one", choices=("one", "all"),
+                   help="'all': shard MAP-Elites batches over every local device "
+                        "(reserved for the multi-device issue; runs on one device now)")
+    p.add_argument("--no-hexapod", action="store_true", help="skip the hexapod rows")
+    args = p.parse_args()
+    if args.devices == "all" and jax.device_count() > 1:
+        print(f"  --devices all: {jax.device_count()} devices seen; multi-device MAP-Elites "
+              "is reserved for the multi-device issue, the rows below use one device")
+    rec = Recorder("map_elites", quick=args.quick, peers=("ribs", "qdax"))
+    gpu = jax.devices()[0].platform != "cpu"
+    evals = 1_024_000 if not args.quick else 512_000
+    qdax_evals = 1_024_000 if (gpu or not args.quick) else 51_200
+    batch = 1024
+    case = f"arm-d{D}-grid{GRID[0]}x{GRID[1]}-b{batch}"
+
+    o = ours(batch, evals)
+    r = ribs_run(batch, evals, repeats=1 if args.quick else 3)
+    q = qdax_run(batch, qdax_evals)
+    rec.row(case, "evals_per_s", "higher", o["evals_per_s"], compile_s=o["compile_s"],
+            peer="ribs", peer_value=r["evals_per_s"], evals=o["evals"], peer_evals=r["evals"],
+            ours_evals_per_cpu_s=o["evals_per_cpu_s"],
+            note="evals_per_cpu_s: evaluations per second of process CPU time (a shared "
+                 "machine's load inflates wall time)")
+    if "error" in q:
+        rec.row(case, "evals_per_s", "higher", o["evals_per_s"], compile_s=o["compile_s"],
+                peer="qdax", peer_value=None, note=q["error"])
+    else:
+        rec.row(case, "evals_per_s", "higher", o["evals_per_s"], compile_s=o["compile_s"],
+                peer="qdax", peer_value=q["evals_per_s"], evals=o["evals"],
+                peer_evals=q["evals"], peer_compile_s=q["compile_s"],
+                note="qdax inserts by brute-force nearest centroid over all cells")
+    rec.row(case, "coverage", "higher", o["coverage"], peer="ribs", peer_value=r["coverage"],
+            evals=o["evals"], note="best reachable ~0.80")
+    if "error" not in q:
+        rec.row(case, "coverage", "higher", q_cov_ours(o, q), peer="qdax",
+                peer_value=q["coverage"], evals=q["evals"])
+    for b in ((4096, 16384, 65536) if gpu else ((4096,) if args.quick else (256, 4096))):
+        ob = ours(b, max(evals, 64 * b))
+        rec.row(f"arm-d{D}-grid{GRID[0]}x{GRID[1]}-b{b}", "evals_per_s", "higher",
+                ob["evals_per_s"], compile_s=ob["compile_s"], evals=ob["evals"],
+                ours_evals_per_cpu_s=ob["evals_per_cpu_s"])
+    if not args.no_hexapod:
+        hexapod_rows(rec, args.quick)
+    rec.finish(args.json)
+
+
+def q_cov_ours(o, q):
+    """Our coverage at qdax's (smaller, on CPU) budget, for a like-for-like row."""
+    if q["evals"] == o["evals"]:
+        return o["coverage"]
+    return ours(1024, q["evals"])["coverage"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,330 @@
+"""jaxmdrl.qd against NumPy float64 references, scikit-learn k-means, pyribs, and the
+driver's resume guarantee (a subprocess stopped by SIGTERM and SIGKILL)."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmdrl import qd
+from jaxmdrl.qd._variation import fast_bits, normal16
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ---------------------------------------------------------------- references (NumPy)
+
+def grid_index_ref(d, shape, low, high):
+    d = np.asarray(d, np.float64)
+    q = np.floor((d - low) / (high - low) * np.asarray(shape)).astype(np.int64)
+    q = np.clip(q, 0, np.asarray(shape) - 1)
+    return np.ravel_multi_index(tuple(q.T), shape)
+
+
+def insert_ref(arch_f, arch_g, arch_d, cells, f, g, d, valid):
+    """Sequential MAP-Elites insertion: per cell the batch's best (lowest index on ties)
+    replaces the elite iff strictly better; invalid / non-finite candidates never enter."""
+    arch_f, arch_g, arch_d = arch_f.copy(), arch_g.copy(), arch_d.copy()
+    best = {}
+    for i in range(len(f)):
+        if not (valid[i] and np.isfinite(f[i]) and np.all(np.isfinite(d[i]))):
+            continue
+        c = cells[i]
+        if c not in best or f[i] > f[best[c]]:
+            best[c] = i
+    inserted = np.zeros(len(f), bool)
+    for c, i in best.items():
+        if f[i] > arch_f[c]:
+            arch_f[c], arch_g[c], arch_d[c] = f[i], g[i], d[i]
+            inserted[i] = True
+    return arch_f, arch_g, arch_d, inserted
+
+
+# ---------------------------------------------------------------- tessellations
+
+@pytest.mark.x64
+def test_grid_index_matches_numpy_including_out_of_box():
+    tess = qd.grid_tessellation((7, 5, 3), (-1.0, 0.0, 2.0), (1.0, 2.0, 5.0))
+    rng = np.random.default_rng(0)
+    d = rng.uniform(-1.5, 5.5, (2000, 3))  # many outside the box -> edge cells
+    d[:3] = [[-1.0, 0.0, 2.0], [1.0, 2.0, 5.0], [0.0, 1.0, 3.5]]  # corners and a centre
+    d = d.astype(jnp.asarray(1.0).dtype).astype(np.float64)
+    got = np.asarray(jax.jit(tess.index)(jnp.asarray(d)))
+    low, high = np.array(tess.low), np.array(tess.high)
+    np.testing.assert_array_equal(got, grid_index_ref(d, tess.shape, low, high))
+    # centres map to their own cell id
+    np.testing.assert_array_equal(np.asarray(tess.index(tess.centers())),
+                                  np.arange(tess.num_cells))
+
+
+def test_cvt_nearest_centroid_and_lloyd_against_sklearn():
+    from sklearn.cluster import KMeans
+
+    key_c, key_x = jax.random.split(jax.random.key(1))
+    tess = qd.cvt_tessellation(key_c, 64, 0.0, 1.0, num_descriptors=3, num_samples=6000,
+                               iterations=40, block=700)
+    c = np.asarray(tess.centroids, np.float64)
+    assert np.all((c >= 0) & (c <= 1))
+    x = np.asarray(jax.random.uniform(key_x, (3000, 3)), np.float64)
+    got = np.asarray(jax.jit(tess.index)(jnp.asarray(x, jnp.float32)))  # 3000 > block: blocks
+    dist = ((x[:, None, :] - c[None]) ** 2).sum(-1)
+    # the chosen centroid is a nearest one (float32 distance ties at 1e-6)
+    np.testing.assert_array_less(dist[np.arange(len(x)), got] - dist.min(1), 1e-6)
+    assert np.mean(got == dist.argmin(1)) > 0.999
+    # held-out quantisation energy within 3% of scikit-learn's k-means on as many samples
+    ours = dist.min(1).mean()
+    km = KMeans(64, n_init=3, random_state=0).fit(np.random.default_rng(0).uniform(
+        0, 1, (6000, 3)))
+    theirs = ((x - km.cluster_centers_[km.predict(x)]) ** 2).sum(-1).mean()
+    random = ((x[:, None] - x[None, :64]) ** 2).sum(-1).min(1).mean()
+    assert ours < 1.03 * theirs and ours < 0.8 * random
+
+
+# ---------------------------------------------------------------- archive
+
+@pytest.mark.x64
+def test_insert_matches_sequential_reference_with_ties_invalid_and_nan():
+    rng = np.random.default_rng(2)
+    tess = qd.grid_tessellation((4, 4), 0.0, 1.0)
+    dt = jnp.asarray(1.0).dtype  # float32, or float64 under JAX_ENABLE_X64
+    archive = qd.archive_init(tess, 3, dt)
+    assert np.all(np.asarray(archive.fitness) == -np.inf)
+    ref_f = np.full(16, -np.inf)
+    ref_g, ref_d = np.zeros((16, 3)), np.zeros((16, 2))
+    insert = jax.jit(qd.archive_insert)
+    for it in range(6):
+        b = 40
+        d = rng.uniform(0, 1, (b, 2))
+        f = np.round(rng.normal(size=b) + 0.3 * it, 1)  # rounded: many exact ties
+        g = rng.normal(size=(b, 3))
+        valid = rng.uniform(size=b) > 0.2
+        f[rng.integers(0, b, 3)] = np.nan
+        d[rng.integers(0, b, 2), 0] = np.inf
+        f, g, d = (a.astype(dt).astype(np.float64) for a in (f, g, d))
+        cells = grid_index_ref(np.where(np.isfinite(d), d, 0.0), tess.shape, 0.0, 1.0)
+        ref_f, ref_g, ref_d, ref_ins = insert_ref(ref_f, ref_g, ref_d, cells, f, g, d, valid)
+        archive, inserted = insert(archive, jnp.asarray(g), jnp.asarray(f), jnp.asarray(d),
+                                   jnp.asarray(valid))
+        np.testing.assert_array_equal(np.asarray(inserted), ref_ins)
+        np.testing.assert_array_equal(np.asarray(archive.fitness), ref_f)
+        np.testing.assert_array_equal(np.asarray(archive.genotypes), ref_g)
+        np.testing.assert_array_equal(np.asarray(archive.descriptors), ref_d)
+    m = qd.archive_metrics(archive, qd_offset=5.0)
+    filled = np.isfinite(ref_f)
+    assert float(m["coverage"]) == pytest.approx(filled.mean())
+    assert float(m["qd_score"]) == pytest.approx((ref_f[filled] + 5.0).sum())
+    assert float(m["max_fitness"]) == ref_f[filled].max()
+
+
+# ---------------------------------------------------------------- variation
+
+def test_random_words_uniform_and_uncorrelated():
+    bits = np.asarray(fast_bits(jax.random.key(3), (200_000,)), np.uint64)
+    u = bits / 2.0**32
+    counts = np.bincount((u * 64).astype(int), minlength=64)
+    chi2 = ((counts - len(u) / 64) ** 2 / (len(u) / 64)).sum()
+    assert chi2 < 110  # chi-square, 63 dof: P(> 110) ~ 2e-4
+    for lag in (1, 2, 7):
+        assert abs(np.corrcoef(u[:-lag], u[lag:])[0, 1]) < 0.01
+    for k in (0, 15, 31):  # single bits are fair
+        assert abs(((bits >> k) & 1).mean() - 0.5) < 0.005
+    z = np.asarray(normal16(jax.random.key(4), (200_000,)), np.float64)
+    assert abs(z.mean()) < 0.01 and abs(z.var() - 1) < 0.015
+    assert abs(((z - z.mean()) ** 4).mean() / z.var() ** 2 - 3) < 0.06
+    assert abs(np.mean(z < -1.0) - 0.158655) < 0.003
+
+
+def test_isoline_and_gaussian_variation_statistics_and_bounds():
+    key_a, key_b, key_c, key_g, key_x = jax.random.split(jax.random.key(5), 5)
+    x1 = jax.random.uniform(key_x, (4000, 6), minval=0.3, maxval=0.7)
+    x2 = jnp.roll(x1, 1, axis=0)
+    # iso only, equal parents: child - x1 ~ N(0, iso^2 I)
+    c = np.asarray(qd.isoline_variation(key_a, x1, x1, 0.02, 0.2) - x1)
+    assert abs(c.std() - 0.02) < 0.0006 and abs(c.mean()) < 0.0005
+    # line only: child - x1 = lambda (x2 - x1), lambda ~ N(0, line^2), one per child
+    c = np.asarray(qd.isoline_variation(key_b, x1, x2, 0.0, 0.3)) - np.asarray(x1)
+    diff = np.asarray(x2 - x1)
+    lam = (c * diff).sum(1) / (diff * diff).sum(1)
+    np.testing.assert_allclose(c, lam[:, None] * diff, atol=1e-6)
+    assert abs(lam.std() - 0.3) < 0.012
+    # clipped to the bounds
+    c = np.asarray(qd.isoline_variation(key_c, x1, x2, 0.5, 3.0, 0.25, 0.75))
+    assert c.min() >= 0.25 and c.max() <= 0.75 and np.mean(c == 0.75) > 0.05
+    g = np.asarray(qd.gaussian_mutation(key_g, x1, 0.05)) - np.asarray(x1)
+    assert abs(g.std() - 0.05) < 0.0015
+
+
+def test_select_uniform_only_filled_cells_and_uniformly():
+    filled = np.zeros(300, bool)
+    filled[np.random.default_rng(6).choice(300, 37, replace=False)] = True
+    idx = np.asarray(qd.select_uniform(jax.random.key(7), jnp.asarray(filled), (2, 18_500)))
+    assert filled[idx].all()
+    counts = np.bincount(idx.ravel(), minlength=300)[filled]
+    chi2 = ((counts - counts.mean()) ** 2 / counts.mean()).sum()
+    assert chi2 < 75  # 36 dof: P(> 75) ~ 2e-4
+
+
+# ---------------------------------------------------------------- the algorithm
+
+def test_map_elites_arm_reaches_ribs_coverage_and_compiles_once():
+    from ribs.archives import GridArchive
+    from ribs.emitters import IsoLineEmitter
+    from ribs.schedulers import Scheduler
+
+    tess = qd.grid_tessellation((40, 40), 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=256, iso_sigma=0.01, line_sigma=0.2)
+    fn = qd.make_run_chunk(config, qd.arm, 120, donate=False)
+    state = qd.map_elites_init(tess, 10)
+    keys = jax.random.split(jax.random.key(8))
+    s1, m1 = fn(keys[0], state)
+    s2, m2 = fn(keys[1], s1)  # a second chunk, a full archive: no recompilation
+    assert fn._cache_size() == 1
+    assert int(s2.evals) == 240 * 256 and int(s2.iteration) == 240
+    cov = np.concatenate([m1["coverage"], m2["coverage"]])
+    assert np.all(np.diff(cov) >= 0) and np.all(np.diff(m2["max_fitness"]) >= 0)
+    # metrics agree with the final archive
+    np.testing.assert_allclose(float(m2["qd_score"][-1]),
+                               float(jnp.sum(jnp.where(s2.archive.filled,
+                                                       s2.archive.fitness, 0.0))), rtol=1e-5)
+    # every elite's stored fitness / descriptor are the arm's, and in its own cell
+    f, d, _ = qd.arm(s2.archive.genotypes)
+    filled = np.asarray(s2.archive.filled)
+    np.testing.assert_allclose(np.asarray(f)[filled], np.asarray(s2.archive.fitness)[filled],
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tess.index(d))[filled], np.flatnonzero(filled))
+    # pyribs, same task, operator and budget
+    rng = np.random.default_rng(0)
+    archive = GridArchive(solution_dim=10, dims=(40, 40), ranges=[(0.0, 1.0)] * 2, seed=0)
+    emitter = IsoLineEmitter(archive, iso_sigma=0.01, line_sigma=0.2,
+                             initial_solutions=rng.uniform(0, 1, (256, 10)),
+                             bounds=[(0.0, 1.0)] * 10, batch_size=256, seed=0)
+    scheduler = Scheduler(archive, [emitter])
+    for _ in range(240):
+        sols = scheduler.ask()
+        fr, dr, _ = qd.arm(jnp.asarray(sols))
+        scheduler.tell(np.asarray(fr), np.asarray(dr))
+    ribs_cov = archive.stats.coverage
+    assert cov[-1] >= ribs_cov - 0.02 and cov[-1] > 0.70  # a disc in a square: <= ~0.81
+    assert float(m2["max_fitness"][-1]) > -1e-3  # the straight arm, fitness 0, is found
+
+
+def test_vmap_over_seeds_equals_separate_runs_and_gaussian_variant():
+    tess = qd.grid_tessellation((10, 10), 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=32, variation="gaussian", sigma=0.1, init_batches=2)
+    state = qd.map_elites_init(tess, 5)
+    run = lambda key: qd.run_chunk(key, state, config, qd.arm, 15)[0].archive.fitness  # noqa
+    keys = lambda: jax.random.split(jax.random.key(9), 3)  # noqa: E731 - fresh each use
+    batched = np.asarray(jax.jit(jax.vmap(run))(keys()))
+    for r in range(3):
+        np.testing.assert_allclose(batched[r], np.asarray(jax.jit(run)(keys()[r])), rtol=1e-6)
+    assert len({tuple(np.isfinite(b)) for b in batched}) > 1  # seeds differ
+    assert np.isfinite(batched).mean() > 0.3
+
+
+def test_invalid_candidates_never_enter_through_the_loop():
+    tess = qd.grid_tessellation((8, 8), 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=64)
+
+    def evaluate(g):  # left half of descriptor space is "unstable"
+        f, d, _ = qd.arm(g)
+        return f, d, d[:, 0] > 0.5
+
+    s, _ = jax.jit(lambda k: qd.run_chunk(k, qd.map_elites_init(tess, 4), config, evaluate,
+                                          30))(jax.random.key(10))
+    filled = np.asarray(s.archive.filled).reshape(8, 8)
+    assert not filled[:4].any() and filled[4:].sum() > 10
+
+
+# ---------------------------------------------------------------- driver
+
+SCRIPT = textwrap.dedent("""
+    import sys, time, jax
+    from jaxmdrl import qd
+    tess = qd.grid_tessellation((20, 20), 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=64)
+    def on_chunk(done, m):
+        print("CHUNK", done, flush=True)
+        time.sleep(0.05)
+    r = qd.run_map_elites(jax.random.key(11), qd.map_elites_init(tess, 6), config, qd.arm,
+                          400, chunk=10, checkpoint=sys.argv[1], resume=True,
+                          progress=False, on_chunk=on_chunk)
+    sys.exit(3 if r.interrupted else 0)
+""")
+
+
+def _driver_run(path, **kw):
+    tess = qd.grid_tessellation((20, 20), 0.0, 1.0)
+    return qd.run_map_elites(jax.random.key(11), qd.map_elites_init(tess, 6),
+                             qd.MapElitesConfig(batch_size=64), qd.arm, 400, chunk=10,
+                             checkpoint=path, progress=False, **kw)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_resume_after_kill_is_bit_for_bit(tmp_path, sig):
+    script = tmp_path / "run.py"
+    script.write_text(SCRIPT)
+    ckpt = str(tmp_path / "map.npz")
+    env = dict(os.environ, PYTHONPATH=REPO)
+    proc = subprocess.Popen([sys.executable, str(script), ckpt], stdout=subprocess.PIPE,
+                            text=True, env=env)
+    for line in proc.stdout:
+        if line.startswith("CHUNK") and int(line.split()[1]) >= 30:
+            break
+    proc.send_signal(sig)
+    rc = proc.wait(timeout=60)
+    proc.stdout.close()
+    assert rc == (3 if sig == signal.SIGTERM else -signal.SIGKILL)
+    _, meta, _ = qd.load_archive(ckpt)
+    assert 30 <= meta["driver"]["done"] < 400  # stopped mid-run, a finished chunk on disk
+    resumed = _driver_run(ckpt, resume=True)
+    fresh = _driver_run(str(tmp_path / "fresh.npz"))
+    for name in ("genotypes", "fitness", "descriptors"):
+        np.testing.assert_array_equal(np.asarray(getattr(resumed.state.archive, name)),
+                                      np.asarray(getattr(fresh.state.archive, name)))
+    np.testing.assert_array_equal(resumed.metrics["coverage"], fresh.metrics["coverage"])
+    assert int(resumed.state.evals) == 400 * 64
+    loaded, _, _ = qd.load_archive(ckpt)
+    np.testing.assert_array_equal(np.asarray(loaded.archive.fitness),
+                                  np.asarray(fresh.state.archive.fitness))
+
+
+def test_host_evaluation_path_matches_jitted_path(tmp_path):
+    calls = []
+
+    arm_jit = jax.jit(qd.arm)
+
+    def host_arm(g):  # gets and returns NumPy arrays, like the native MuJoCo backend
+        assert isinstance(g, np.ndarray)
+        calls.append(len(g))
+        return tuple(np.asarray(x) for x in arm_jit(g))
+
+    tess = qd.grid_tessellation((20, 20), 0.0, 1.0)
+    args = (qd.map_elites_init(tess, 6), qd.MapElitesConfig(batch_size=64))
+    host = qd.run_map_elites(jax.random.key(12), *args, host_arm, 40, chunk=15,
+                             host_evaluate=True, progress=False)
+    jit = qd.run_map_elites(jax.random.key(12), *args, qd.arm, 40, chunk=15, progress=False)
+    assert calls == [64] * 40
+    np.testing.assert_array_equal(np.isfinite(host.state.archive.fitness),
+                                  np.isfinite(jit.state.archive.fitness))
+    np.testing.assert_allclose(np.asarray(host.state.archive.genotypes),
+                               np.asarray(jit.state.archive.genotypes), atol=1e-6)
+
+
+def test_resume_refuses_other_settings(tmp_path):
+    from jaxmdrl.utils import UsageError
+
+    path = str(tmp_path / "m.npz")
+    tess = qd.grid_tessellation((5, 5), 0.0, 1.0)
+    qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 3),
+                      qd.MapElitesConfig(batch_size=8), qd.arm, 4, chunk=2, checkpoint=path,
+                      progress=False)
+    with pytest.raises(UsageError, match="batch_size=8"):
+        qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 3),
+                          qd.MapElitesConfig(batch_size=16), qd.arm, 4, chunk=2,
+                          checkpoint=path, resume=True, progress=False)
