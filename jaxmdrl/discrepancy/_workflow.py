@@ -1,0 +1,302 @@
+"""The discrepancy workflow: replay, localise, fit candidates, select, verdict.
+
+1. Replay every measured state with the measured controls in MJX (vmapped over
+   segments), horizon H: one-step and H-step errors per dof (nominal model).
+2. Localise the residual (:mod:`._localise`).
+3. Screen every candidate of the effect library with one linearised Gauss-Newton step
+   on a training chunk (its residual signature, through MJX's Jacobian).
+4. Fit the best few by Gauss-Newton-preconditioned descent (optax) on all training
+   trajectories, score each on held-out trajectories by the multi-step error with the
+   Bayesian information criterion ``BIC = n log(mse) + k log(n)`` (n held-out
+   segments, k effects), and add the best greedily while it lowers the BIC and cuts
+   the held-out error by at least ``min_gain``. Pairs that fit the held-out data
+   equally well are reported as confounded, with the excitation that separates them.
+5. Verdict: ``explained`` if the chosen effects close at least ``explained_fraction``
+   of the held-out gap; otherwise, if the H-step residual is predictable from the
+   state and command on held-out data (random-feature ridge regression, R^2 above
+   ``predictable_r2``), ``unexplained`` (effects that helped only in part are listed as
+   ``partial_effects``, not claimed), and a GP is fitted to the residual; if not,
+   ``no_discrepancy``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable
+
+import mujoco
+import numpy as np
+
+from jaxmdrl.discrepancy import _data, _effects, _fit, _localise, _sim
+from jaxmdrl.utils import check
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscrepancyConfig:
+    """Static settings. ``H``: replay horizon (samples); ``L``: control history (samples,
+    bounds the delay); ``S``: segments per compiled chunk."""
+
+    H: int = 10
+    L: int = 5
+    S: int = 128
+    max_train_segments: int = 512
+    max_held_segments: int = 256
+    held_fraction: float = 0.3
+    seed: int = 0
+    max_effects: int = 3
+    top_m: int = 3
+    fit_iters: int = 10
+    min_gain: float = 0.05
+    explained_fraction: float = 0.5
+    predictable_r2: float = 0.1
+    gp: bool = True
+
+
+@dataclasses.dataclass
+class DiscrepancyResult:
+    report: dict                      # the report.json content
+    lib: _effects.Library
+    theta: np.ndarray                 # [P] corrected parameters
+    chosen: list                      # [(Candidate, value, interval)]
+    localisation: dict
+    extras: dict                      # arrays for plots and the notebook
+
+
+def _heldout_errors(sim, theta, chunks):
+    es, rs = [], []
+    for ch, dev in chunks:
+        r = np.asarray(sim.predict(theta, dev)[2], float)
+        msk = ch["mask"] > 0
+        es.append(np.mean(r[msk] ** 2, axis=(1, 2)))
+        rs.append(r[msk])
+    return np.concatenate(es), np.concatenate(rs)
+
+
+def _bic(e: np.ndarray, k: int) -> float:
+    n = len(e)
+    return float(n * np.log(max(np.mean(e), 1e-300)) + k * np.log(n))
+
+
+def _features(meas, chunks, H, eps, rng_w=None):
+    rows = []
+    for ch, _ in chunks:
+        msk = ch["mask"] > 0
+        n_i, t_i = ch["_traj"][msk], ch["_t"][msk]
+        qv = meas.qvel[n_i, t_i]
+        qp = meas.qpos[n_i, t_i]
+        u0 = meas.ctrl[n_i, t_i]
+        um = np.mean(ch["uwin"][msk][:, -H:], axis=1)
+        rows.append(np.concatenate([qv, np.tanh(qv / eps), np.cos(qp), np.sin(qp), qp, u0, um], 1))
+    return np.concatenate(rows)
+
+
+def predictability(X_tr, Y_tr, X_te, Y_te, n_features: int = 200, seed: int = 0) -> float:
+    """Held-out R^2 of a ridge regression on random Fourier features (a GP-like black box
+    with an RBF kernel; Rahimi & Recht 2007) of standardised inputs."""
+    mu, sd = X_tr.mean(0), X_tr.std(0) + 1e-9
+    Xa, Xb = (X_tr - mu) / sd, (X_te - mu) / sd
+    rng = np.random.default_rng(seed)
+    W = rng.normal(0, 1.0 / np.sqrt(max(Xa.shape[1], 1)), (Xa.shape[1], n_features))
+    b = rng.uniform(0, 2 * np.pi, n_features)
+
+    def phi(X):
+        return np.concatenate([np.cos(X @ W + b) * np.sqrt(2.0 / n_features), X, np.ones((len(X), 1))], 1)
+
+    Fa, Fb = phi(Xa), phi(Xb)
+    ym = Y_tr.mean(0)
+    lam = 1e-2 * len(Fa)
+    coef = np.linalg.solve(Fa.T @ Fa + lam * np.eye(Fa.shape[1]), Fa.T @ (Y_tr - ym))
+    pred = Fb @ coef + ym
+    ss_res = float(np.sum((Y_te - pred) ** 2))
+    ss_tot = float(np.sum((Y_te - Y_tr.mean(0)) ** 2))
+    return 1.0 - ss_res / max(ss_tot, 1e-300)
+
+
+def _contacts(m, meas, starts):
+    if m.ngeom == 0 or (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT):
+        return None
+    d = mujoco.MjData(m)
+    out = np.zeros(len(starts))
+    for i, (n, t) in enumerate(starts):
+        d.qpos[:] = meas.qpos[n, t]
+        d.qvel[:] = meas.qvel[n, t]
+        mujoco.mj_forward(m, d)
+        out[i] = sum(1 for c in d.contact[:d.ncon] if c.dist < 0)
+    return out if out.std() > 0 else None
+
+
+def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig = DiscrepancyConfig(),
+            progress: Callable[[str], None] | None = None) -> DiscrepancyResult:
+    """Run the whole workflow on checked data ``meas`` for model ``m`` (see module doc)."""
+    t_start = time.perf_counter()
+    say = progress or (lambda s: None)
+    cfg0 = config
+    H = min(cfg0.H, meas.T - 2)
+    check(H >= 1, f"trajectories have T = {meas.T} samples; need at least 3")
+    ctrl_max = np.abs(meas.ctrl).max(axis=(0, 1)) if m.nu else np.zeros(0)
+    lib = _effects.build_library(m, ctrl_abs_max=ctrl_max)
+    simcfg = _sim.SimConfig(n_sub=meas.n_sub, H=H, L=cfg0.L, S=cfg0.S)
+    say("compiling the MJX replay (once per model)")
+    sim = _sim.get_simulator(m, lib, simcfg, meas.dt)
+    # delays are bounded by the control history in the window
+    lib_c = []
+    for c in lib.candidates:
+        if c.name == "control_delay":
+            c = dataclasses.replace(c, upper=(cfg0.L - 0.5) * meas.dt)
+        lib_c.append(c)
+    lib = _effects.Library(tuple(lib_c), lib.theta0)
+    train, held = _data.split(meas.N, cfg0.held_fraction, cfg0.seed)
+    w, eps = _data.channel_scales(meas, H)
+    mk = lambda tr, mx: [(c, _data.device_chunk(c)) for c in  # noqa: E731
+                         _data.segments(meas, tr, H, cfg0.L, cfg0.S, mx, w, eps)]
+    tr_chunks = mk(train, cfg0.max_train_segments)
+    he_chunks = mk(held, cfg0.max_held_segments)
+    theta0 = lib.theta0.copy()
+
+    # 1. replay at nominal
+    say("replaying the nominal model")
+    e0, r0_held = _heldout_errors(sim, theta0, he_chunks)
+    gap_before = float(np.sqrt(np.mean(e0)))
+    # one-step residuals on all segments (localisation)
+    starts, ar, r1_tr = [], [], []
+    for ch, dev in tr_chunks + he_chunks:
+        r = np.asarray(sim.predict(theta0, dev)[2], float)
+        msk = ch["mask"] > 0
+        starts.append(np.stack([ch["_traj"][msk], ch["_t"][msk]], 1))
+        ar.append(-r[msk, 0, m.nv:] / w[m.nv:] / meas.dt)
+    starts = np.concatenate(starts)
+    ar = np.concatenate(ar)
+    say("localising the residual")
+    loc = _localise.localise(m, meas, starts, ar, cfg0.L, contacts=_contacts(m, meas, starts))
+
+    # 3-4. greedy selection
+    chosen: list[_effects.Candidate] = []
+    theta = theta0.copy()
+    cur_e = e0
+    cur_bic = _bic(e0, 0)
+    rounds = []
+    confounded = []
+    last_fit = None
+    screen_chunk = tr_chunks[0]
+    for rnd in range(cfg0.max_effects):
+        remaining = [c for c in lib.candidates if c not in chosen]
+        if not remaining:
+            break
+        say(f"round {rnd + 1}: screening {len(remaining)} candidate effects")
+        scr = sorted(_fit.screen(sim, theta, remaining, screen_chunk), key=lambda s: s.ratio)
+        top = [s for s in scr if s.ratio < 1.0 - 0.5 * cfg0.min_gain][:cfg0.top_m]
+        fits = []
+        for s in top:
+            say(f"round {rnd + 1}: fitting {s.cand.key}")
+            th_init = theta.copy()
+            th_init[s.cand.index] = s.theta_init[s.cand.index]
+            fr = _fit.fit(sim, th_init, chosen + [s.cand], tr_chunks, max_iter=cfg0.fit_iters)
+            e, _ = _heldout_errors(sim, fr.theta, he_chunks)
+            fits.append({"cand": s.cand, "fit": fr, "e": e, "bic": _bic(e, len(chosen) + 1),
+                         # share of the ORIGINAL held-out mean squared gap this effect closes
+                         "gain": float((np.mean(cur_e) - np.mean(e)) / np.mean(e0)),
+                         "screen_ratio": s.ratio,
+                         "column": s.column})
+        rounds.append({
+            "round": rnd + 1,
+            "screen": [{"effect": s.cand.key, "predicted_ratio": round(s.ratio, 4)} for s in scr[:8]],
+            "fits": [{"effect": f["cand"].key, "value": float(f["fit"].values[-1]),
+                      "heldout_gap": float(np.sqrt(np.mean(f["e"]))), "bic": f["bic"],
+                      "gain": f["gain"]} for f in fits]})
+        if not fits:
+            break
+        best = min(fits, key=lambda f: f["bic"])
+        if not (best["bic"] < cur_bic and best["gain"] >= cfg0.min_gain):
+            break
+        for f in fits:
+            if f is best or f["gain"] < cfg0.min_gain:
+                continue
+            close = abs(np.mean(f["e"]) - np.mean(best["e"])) / np.mean(best["e"])
+            a, b = best["column"], f["column"]
+            cos = float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
+            if close < 0.05:
+                confounded.append({
+                    "effects": [best["cand"].key, f["cand"].key],
+                    "heldout_gap": [float(np.sqrt(np.mean(best["e"]))), float(np.sqrt(np.mean(f["e"])))],
+                    "jacobian_cosine": round(cos, 4),
+                    "separate_by": _effects.separating_excitation(best["cand"].name, f["cand"].name)})
+        chosen.append(best["cand"])
+        theta = best["fit"].theta
+        cur_e = best["e"]
+        cur_bic = best["bic"]
+        last_fit = best["fit"]
+
+    # 5. verdict
+    e_after, r_after_held = _heldout_errors(sim, theta, he_chunks)
+    gap_after = float(np.sqrt(np.mean(e_after)))
+    closed = 1.0 - gap_after / max(gap_before, 1e-300)
+    X_tr = _features(meas, tr_chunks, H, eps)
+    X_he = _features(meas, he_chunks, H, eps)
+
+    def last_step(th, chunks):
+        out = []
+        for ch, dev in chunks:
+            r = np.asarray(sim.predict(th, dev)[2], float)
+            out.append(r[ch["mask"] > 0, -1, :])
+        return np.concatenate(out)
+
+    r2_before = predictability(X_tr, last_step(theta0, tr_chunks), X_he, last_step(theta0, he_chunks))
+    r2_after = predictability(X_tr, last_step(theta, tr_chunks), X_he, last_step(theta, he_chunks)) \
+        if chosen else r2_before
+    effects_out = []
+    if last_fit is not None:
+        for c, v, iv, sd in zip(last_fit.active, last_fit.values, last_fit.interval, last_fit.sd):
+            effects_out.append({"name": c.name, "target": c.target, "value": float(v), "unit": c.unit,
+                                "interval": [float(iv[0]), float(iv[1])], "sd": float(sd),
+                                "nominal": c.nominal})
+    partial = []
+    if chosen and closed >= cfg0.explained_fraction:
+        verdict = "explained"
+    elif chosen or r2_before > cfg0.predictable_r2:
+        verdict = "unexplained"
+        partial, effects_out = effects_out, []
+    else:
+        verdict = "no_discrepancy"
+    names = _effects.dof_names(m)
+    sq = 1.0 / w
+    per_dof = {}
+    for d in range(m.nv):
+        rb = r0_held[..., d] * sq[d]
+        ra = r_after_held[..., d] * sq[d]
+        vb = r0_held[..., m.nv + d] * sq[m.nv + d]
+        va = r_after_held[..., m.nv + d] * sq[m.nv + d]
+        per_dof[names[d]] = {"before": float(np.sqrt(np.mean(rb ** 2))),
+                             "after": float(np.sqrt(np.mean(ra ** 2))),
+                             "qvel_before": float(np.sqrt(np.mean(vb ** 2))),
+                             "qvel_after": float(np.sqrt(np.mean(va ** 2)))}
+    report: dict[str, Any] = {
+        "verdict": verdict,
+        "effects": effects_out,
+        "gap_before": gap_before,
+        "gap_after": gap_after if verdict == "explained" else gap_before,
+        "per_dof": per_dof,
+        "confounded": confounded,
+        "partial_effects": partial,
+        "gap_closed_fraction": closed if verdict == "explained" else 0.0,
+        "gap_definition": ("RMS over held-out segments, steps 1..H and all position (tangent) and "
+                           "velocity channels, of (simulated - measured) / channel scale; "
+                           "per_dof before/after: RMS position error in the joint's unit "
+                           "(m or rad), qvel_*: velocity error"),
+        "horizon_samples": H, "dt": meas.dt,
+        "train_trajectories": train.tolist(), "heldout_trajectories": held.tolist(),
+        "residual_predictability_r2": {"before": r2_before, "after": r2_after},
+        "localisation": loc,
+        "rounds": rounds,
+        "wall_s": None,
+    }
+    extras = {"sim": sim, "w": w, "eps": eps, "train": train, "held": held, "H": H,
+              "he_chunks": he_chunks, "tr_chunks": tr_chunks, "theta0": theta0,
+              "theta_partial": theta, "X_tr": X_tr, "X_he": X_he, "starts": starts, "ar": ar}
+    if verdict == "unexplained":
+        theta_out = theta0
+    else:
+        theta_out = theta
+    report["wall_s"] = time.perf_counter() - t_start
+    chosen_out = [(c, float(theta[c.index])) for c in chosen] if verdict == "explained" else []
+    return DiscrepancyResult(report, lib, theta_out, chosen_out, loc, extras)
