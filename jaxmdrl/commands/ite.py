@@ -1,0 +1,123 @@
+"""``jaxmdrl ite``: damage recovery with Intelligent Trial and Error on a MAP-Elites map.
+
+For each damage, the whole map is first evaluated on the damaged robot (the oracle: the
+best any gait of the map can do; cached next to the map), then IT&E adapts from the map
+with ``--seeds`` replicates per damage, all damages x seeds in one vmapped, jitted call
+whose trials read the damaged robot's (deterministic) outcome of the gait tried.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+NAME = "ite"
+HELP = "adapt a damaged hexapod with IT&E (map-based Bayesian optimisation)"
+
+
+def shipped_map_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "hexapod_map.npz")
+
+
+def shipped_oracle_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data",
+                        "hexapod_oracle.npz")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--map", default=None,
+                   help="map from `jaxmdrl map-elites --task hexapod-duty` (default: the "
+                        "small map shipped with the package)")
+    p.add_argument("--damage", default="leg-0..leg-5",
+                   help="damages, e.g. leg-0..leg-5, leg-2, short-1, lock-4, weak-7 "
+                        "(comma-separated)")
+    p.add_argument("--seeds", type=int, default=10, help="replicates per damage")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=("auto", "mjx", "native"), default="auto",
+                   help="simulator of the damaged robot (auto: native on CPU, MJX on GPU)")
+    p.add_argument("--max-trials", type=int, default=20)
+    p.add_argument("--stop-ratio", type=float, default=0.9)
+    p.add_argument("--lengthscale", type=float, default=0.4)
+    p.add_argument("--kappa", type=float, default=0.05)
+    p.add_argument("--obs-noise", type=float, default=0.05,
+                   help="relative sd of multiplicative noise on each measured distance "
+                        "(what makes the seeds differ: the simulator is deterministic)")
+    p.add_argument("--oracle-cache", default=None,
+                   help="cache of the damaged robot's evaluation of the whole map (default: "
+                        "MAP.oracle.npz, or the shipped cache for the shipped map)")
+    p.add_argument("--json", default=None, help="write the results (CONTRACTS.md)")
+
+
+def run(args) -> int:
+    import jax
+
+    from jaxmdrl import qd
+    from jaxmdrl.envs.backends import resolve_backend
+    from jaxmdrl.envs.hexapod import damage_from_name
+    from jaxmdrl.methods import ite
+    from jaxmdrl.utils import check, device_description, write_json_atomic
+
+    path = args.map or shipped_map_path()
+    state, meta, _ = qd.load_archive(path)
+    archive = state.archive
+    check(meta.get("env_task", "duty") == "duty" and archive.genotypes.shape[-1] == 36,
+          f"{path!r} is not a hexapod-duty map (build one with `jaxmdrl map-elites --task "
+          "hexapod-duty`)")
+    check(bool(archive.filled.any()), f"{path!r} holds an empty map")
+    damages = ite.expand_damages(args.damage)
+    for d in damages:
+        damage_from_name(d)  # one-line error for an unknown damage
+    check(args.seeds >= 1 and args.max_trials >= 1, "--seeds and --max-trials must be >= 1")
+    backend = resolve_backend(args.backend)
+    episode_s = float(meta.get("episode_s", 5.0))
+    config = ite.ITEConfig(max_trials=args.max_trials, stop_ratio=args.stop_ratio,
+                           lengthscale=args.lengthscale, kappa=args.kappa,
+                           obs_noise=args.obs_noise, episode_s=episode_s)
+    cache = args.oracle_cache or (shipped_oracle_path() if args.map is None
+                                  else os.path.splitext(path)[0] + ".oracle.npz")
+    tables = ite.load_oracle_cache(cache, archive, backend, episode_s)
+    missing = [d for d in damages if d not in tables]
+    t0 = time.perf_counter()
+    if missing:
+        print(f"evaluating the map's {int(archive.filled.sum())} gaits on "
+              f"{len(missing)} damaged robot(s) ({backend}) for the oracle ...", flush=True)
+        for d in missing:
+            tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s)
+        ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
+    t1 = time.perf_counter()
+    summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,
+                                           args.seeds, config, backend, tables)
+    t2 = time.perf_counter()
+    print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
+          f"{'baseline':>8}  acceptance (>= 0.9 oracle, <= 15 trials, beats baseline)")
+    ok_all = True
+    for s in summaries:
+        ok = (s["ratio_to_oracle_median"] is not None and s["ratio_to_oracle_median"] >= 0.9
+              and s["trials_median"] <= 15 and s["beats_baseline"])
+        ok_all &= ok
+        print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {s['speed_found_median']:>9.4f} "
+              f"{s['oracle_speed']:>7.4f} {s['ratio_to_oracle_median']:>6.3f} "
+              f"{s['baseline_speed']:>8.4f}  {'ok' if ok else 'NOT MET'}")
+    print(f"oracle {t1 - t0:.1f} s, adaptation of {len(replicates)} replicates {t2 - t1:.1f} s")
+    if args.json:
+        out = {"command": NAME, "device": device_description(), "seed": args.seed,
+               "config": {"map": path, "damages": damages, "seeds": args.seeds,
+                          "backend": backend, "max_trials": args.max_trials,
+                          "stop_ratio": args.stop_ratio, "lengthscale": args.lengthscale,
+                          "noise": config.noise, "kappa": args.kappa,
+                          "obs_noise": args.obs_noise, "episode_s": episode_s},
+               "replicates": replicates, "all_accepted": ok_all,
+               "oracle_s": t1 - t0, "adapt_s": t2 - t1}
+        if len(summaries) == 1:
+            out["summary"] = summaries[0]
+        else:
+            out["summaries"] = summaries
+            out["summary"] = {
+                "damage": ",".join(damages),
+                "trials_median": max(s["trials_median"] for s in summaries),
+                "ratio_to_oracle_median": min(s["ratio_to_oracle_median"] or 0.0
+                                              for s in summaries),
+                "note": "worst damage's trials_median and ratio_to_oracle_median; "
+                        "per damage under 'summaries'"}
+        write_json_atomic(args.json, out)
+    return 0

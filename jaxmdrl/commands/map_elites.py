@@ -1,0 +1,134 @@
+"""``jaxmdrl map-elites``: fill a map of hexapod gaits with MAP-Elites.
+
+Tasks: ``hexapod-duty`` (IT&E, Cully et al. 2015: 5-s episodes, fitness = forward
+distance [m], descriptor = the 6 duty factors on a 5^6 grid whose cells are centred on
+0, 0.25, ..., 1 as in the original) and ``hexapod-xy`` (RTE, Chatzilygeroudis et al.
+2018: 3-s episodes, fitness = the arc-heading criterion [rad, <= 0], descriptor = final
+x-y on a 60 x 60 grid over [-1.5, 1.5]^2 m). The output file is also the checkpoint:
+``--resume`` continues an interrupted run bit-for-bit.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+
+NAME = "map-elites"
+HELP = "fill a map of hexapod gaits with MAP-Elites (IT&E / RTE repertoires)"
+
+TASKS = {
+    "hexapod-duty": {"episode_s": 5.0, "shape": (5,) * 6, "low": -0.125, "high": 1.125,
+                     "env_task": "duty", "qd_offset": 1.0},
+    "hexapod-xy": {"episode_s": 3.0, "shape": (60, 60), "low": -1.5, "high": 1.5,
+                   "env_task": "xy", "qd_offset": math.pi},
+}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", choices=sorted(TASKS), default="hexapod-duty")
+    p.add_argument("--evals", type=int, required=True, help="evaluation budget")
+    p.add_argument("--backend", choices=("auto", "mjx", "native"), default="auto",
+                   help="auto: native MuJoCo on a CPU, MJX on a GPU")
+    p.add_argument("--out", required=True, help="the map (.npz); also the checkpoint")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--json", default=None, help="write the summary JSON (CONTRACTS.md)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="evaluations per iteration (default 256 on CPU, 4096 on GPU)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="iterations per compiled call and per checkpoint")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variation", choices=("isoline", "gaussian"), default="isoline")
+    p.add_argument("--iso-sigma", type=float, default=0.01)
+    p.add_argument("--line-sigma", type=float, default=0.2)
+    p.add_argument("--sigma", type=float, default=0.05, help="gaussian mutation sigma")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def hexapod_evaluator(task: str, backend: str):
+    """``(evaluate, host)``: the evaluation function of a MAP-Elites task and whether it
+    must run on the host (native MuJoCo) rather than inside jit (MJX)."""
+    from jaxmdrl.envs import hexapod
+    from jaxmdrl.envs.backends import resolve_backend
+
+    spec = TASKS[task]
+    backend = resolve_backend(backend)
+    if backend == "mjx":
+        fn = hexapod.evaluate_fn(hexapod.HexapodConfig(episode_s=spec["episode_s"]))
+        intact = hexapod.intact()
+
+        def evaluate(genotypes):
+            o = fn(genotypes, intact)
+            if spec["env_task"] == "duty":
+                return o.forward, o.duty, o.valid
+            return o.arc, o.xy, o.valid
+
+        return evaluate, False, backend
+
+    def evaluate_host(genotypes):
+        return hexapod.evaluate(genotypes, None, backend="native",
+                                episode_s=spec["episode_s"], task=spec["env_task"])
+
+    return evaluate_host, True, backend
+
+
+def run(args) -> int:
+    import jax
+    import numpy as np
+
+    from jaxmdrl import qd
+    from jaxmdrl.utils import check, device_description, write_json_atomic
+
+    check(args.evals >= 1, f"--evals must be >= 1, got {args.evals}")
+    check(not args.resume or os.path.exists(args.out),
+          f"--resume: {args.out!r} does not exist (drop --resume to start a new map)")
+    gpu = jax.devices()[0].platform != "cpu"
+    batch = args.batch or (4096 if gpu else 256)
+    check(batch >= 1, f"--batch must be >= 1, got {batch}")
+    chunk = args.chunk or (20 if gpu else 4)
+    spec = TASKS[args.task]
+    evaluate, host, backend = hexapod_evaluator(args.task, args.backend)
+    iterations = max(1, math.ceil(args.evals / batch))
+    tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
+    config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
+                                iso_sigma=args.iso_sigma, line_sigma=args.line_sigma,
+                                sigma=args.sigma, qd_offset=spec["qd_offset"])
+    from jaxmdrl.envs.hexapod import GENOTYPE_DIM
+
+    meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
+            "backend": backend, "env_task": spec["env_task"],
+            "command": "jaxmdrl map-elites " + " ".join(sys.argv[2:]) if len(sys.argv) > 2
+            else "jaxmdrl map-elites"}
+    if not args.resume and os.path.exists(args.out):
+        os.unlink(args.out)  # a new run: never resume by accident
+    t0 = time.perf_counter()
+    result = qd.run_map_elites(jax.random.key(args.seed), qd.map_elites_init(tess, GENOTYPE_DIM),
+                               config, evaluate, iterations, chunk=chunk, checkpoint=args.out,
+                               resume=args.resume, host_evaluate=host,
+                               progress=not args.no_progress, meta=meta, desc=args.task)
+    wall = time.perf_counter() - t0
+    m = qd.archive_metrics(result.state.archive, spec["qd_offset"])
+    evals = int(result.state.evals)
+    summary = {"evals": evals, "coverage": float(m["coverage"]),
+               "qd_score": float(m["qd_score"]), "max_fitness": float(m["max_fitness"]),
+               "evals_per_s": evals / wall,
+               "backend": backend, "filled": int(np.sum(np.asarray(result.state.archive.filled)))}
+    if args.resume:
+        summary["evals_per_s"] = None  # part of the work was done by an earlier invocation
+    print(f"map-elites {args.task}: {evals} evaluations, coverage {summary['coverage']:.4f} "
+          f"({summary['filled']} cells), max fitness {summary['max_fitness']:.4f}, "
+          f"QD score {summary['qd_score']:.2f}, {wall:.1f} s -> {args.out}")
+    if result.interrupted:
+        print(f"interrupted: the map so far is in {args.out}; continue with --resume")
+    if args.json:
+        write_json_atomic(args.json, {
+            "command": NAME, "device": device_description(), "seed": args.seed,
+            "config": {"task": args.task, "evals": args.evals, "batch": batch, "chunk": chunk,
+                       "backend": backend, "variation": args.variation,
+                       "iso_sigma": args.iso_sigma, "line_sigma": args.line_sigma,
+                       "sigma": args.sigma, "grid": list(spec["shape"]),
+                       "episode_s": spec["episode_s"], "out": args.out},
+            "summary": summary, "replicates": [],
+            "interrupted": result.interrupted})
+    return 3 if result.interrupted else 0
