@@ -38,7 +38,8 @@ class FitConfig:
     below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
     ``restart_scale``: std of the log-space perturbation of the other starts;
     ``fit_noise`` / ``fit_mean``: whether noise / mean parameters move; ``min_noise``:
-    lower bound of the noise variance (default 1e-8 in float64, 1e-6 in float32);
+    lower bound of the noise variance relative to the variance of the targets (default
+    1e-10 in float64, 1e-5 in float32, where a smaller noise makes the Cholesky fail);
     ``penalty``: add the PILCO length-scale / signal-to-noise penalty.
     """
 
@@ -71,7 +72,7 @@ class FitInfo:
 def _min_noise(config: FitConfig, dtype) -> float:
     if config.min_noise is not None:
         return float(config.min_noise)
-    return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-6
+    return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
 def pilco_penalty(params: GPParams, x_std, power=30.0, ls_ratio=100.0, snr=500.0):
@@ -93,6 +94,7 @@ def _hinge(a, lo, hi):
 
 
 def _clip(params: GPParams, log_noise_lo) -> GPParams:
+    """Clip kernel log-parameters to the bounds and ``log_noise [E]`` to ``log_noise_lo [E]``."""
     kernel = jax.tree_util.tree_map(lambda a: jnp.clip(a, _LOG_LO, _LOG_HI), params.kernel)
     return GPParams(kernel, params.mean, jnp.clip(params.log_noise, log_noise_lo, _LOG_HI))
 
@@ -162,16 +164,17 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
     """
     dtype = data.X.dtype
     jitter = _jitter(jitter, dtype)
-    log_noise_lo = math.log(_min_noise(config, dtype))
     X, mask = _masked_inputs(data)
     n = jnp.maximum(data.count, 1).astype(dtype)
     ymean = data_mean(data)
     Yres = jnp.where(mask[:, None], data.Y - params.mean.fixed(X, ymean), 0.0)  # [C, E]
+    yvar = jnp.sum(jnp.where(mask[:, None], (data.Y - ymean) ** 2, 0.0), 0) / n  # [E]
+    log_noise_lo = math.log(_min_noise(config, dtype)) + jnp.log(jnp.maximum(yvar, 1e-12))
     x_std = jnp.sqrt(jnp.sum(jnp.where(mask[:, None], (X - jnp.sum(X, 0) / n) ** 2, 0.0), 0) / n)
     x_std = jnp.maximum(x_std, 1e-6)
     E = params.num_outputs
 
-    def objective_for(Ysub):
+    def objective_for(Ysub, noise_lo):
         def objective(p: GPParams):
             if not config.fit_noise:
                 p = GPParams(p.kernel, p.mean, jax.lax.stop_gradient(p.log_noise))
@@ -185,26 +188,27 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
                                           config.snr)
             val = val + _HINGE * sum(_hinge(a, _LOG_LO, _LOG_HI)
                                      for a in jax.tree_util.tree_leaves(p.kernel))
-            val = val + _HINGE * _hinge(p.log_noise, log_noise_lo, _LOG_HI)
+            val = val + _HINGE * _hinge(p.log_noise, noise_lo, _LOG_HI)
             val = val / n
             return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))
         return objective
 
     starts = _perturb(key, params, config)  # leaves [R, ...]
     if params.mean.shared:
-        obj = objective_for(Yres)
+        obj = objective_for(Yres, log_noise_lo)
         p, vals, steps = jax.vmap(lambda p0: _minimise(obj, p0, config))(starts)
         best = jnp.argmin(vals)
         out = jax.tree_util.tree_map(lambda a: a[best], p)
     else:
-        def solve(p0_e, y_e):  # one output, leaves with a leading axis of size 1
+        def solve(p0_e, y_e, lo_e):  # one output, leaves with a leading axis of size 1
             p0_e = jax.tree_util.tree_map(lambda a: a[None], p0_e)
-            p, v, s = _minimise(objective_for(y_e[:, None]), p0_e, config)
+            p, v, s = _minimise(objective_for(y_e[:, None], lo_e[None]), p0_e, config)
             return jax.tree_util.tree_map(lambda a: a[0], p), v, s
 
         # vmap over restarts (axis 0 of every leaf) and outputs (axis 1; data column e).
-        per_output = jax.vmap(solve, in_axes=(0, 1))
-        p, vals, steps = jax.vmap(per_output, in_axes=(0, None))(starts, Yres)  # [R, E]
+        per_output = jax.vmap(solve, in_axes=(0, 1, 0))
+        p, vals, steps = jax.vmap(per_output, in_axes=(0, None, None))(
+            starts, Yres, log_noise_lo)  # [R, E]
         best = jnp.argmin(vals, axis=0)  # [E]
         out = jax.tree_util.tree_map(lambda a: a[best, jnp.arange(E)], p)
     out = _clip(out, log_noise_lo)

@@ -15,6 +15,9 @@ axis and everything is vmapped over it; the factor is ``chol [E, C, C]``.
 The log marginal likelihood has a hand-written reverse-mode rule
 (R&W eq. 5.9: ``d/dK = 1/2 (alpha alpha^T - K^-1)``, ``d/dr = -alpha``): autodiff through
 the Cholesky was the dominant cost, the rule costs one triangular inverse.
+
+Only Cholesky and matrix products are used (see ``_linalg``): the posterior keeps the
+inverse factor ``L^-1`` so that predictions and updates are matrix products.
 """
 
 from __future__ import annotations
@@ -23,10 +26,10 @@ import math
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve, solve_triangular
 
 from jaxmdrl.gp._data import GPData, data_add
 from jaxmdrl.gp._kernels import Kernel
+from jaxmdrl.gp._linalg import tril_inverse
 from jaxmdrl.gp._means import DataMean, Mean
 from jaxmdrl.utils import dataclass, static_field
 
@@ -97,28 +100,55 @@ def _residuals(params: GPParams, X, Y, mask, ymean):
     return jnp.where(mask[:, None], Y - params.mean(X, ymean), 0.0)
 
 
+def _cholesky(K):
+    """Cholesky factor of ``K [C, C]``; when it fails (float32, near-singular K), retried
+    with diagonal jitter ``1e-6 * mean(diag K) * 10^j``, j = 0..5, until it succeeds."""
+    L = jnp.linalg.cholesky(K)
+    scale = 1e-6 * jnp.mean(jnp.diagonal(K))
+    eye = jnp.eye(K.shape[0], dtype=K.dtype)
+
+    def failed(c):
+        return (~jnp.all(jnp.isfinite(jnp.diagonal(c[0])))) & (c[1] < 6)
+
+    def retry(c):
+        _, j = c
+        return jnp.linalg.cholesky(K + scale * (10.0 ** j) * eye), j + 1
+
+    L, _ = jax.lax.while_loop(failed, retry, (L, jnp.asarray(0, jnp.int32)))
+    return L
+
+
+def _factor(K):
+    """``L = chol(K)``, ``L^-1``."""
+    L = _cholesky(K)
+    return L, tril_inverse(L)
+
+
+def _lml_value(L, Linv, r, n):
+    alpha = Linv.T @ (Linv @ r)
+    val = (-0.5 * jnp.dot(r, alpha) - jnp.sum(jnp.log(jnp.diagonal(L)))
+           - 0.5 * n * math.log(2.0 * math.pi))
+    return val, alpha
+
+
 @jax.custom_vjp
 def _lml_gram(K, r, n):
     """Log marginal likelihood from a Gram matrix ``K [C, C]`` and residual ``r [C]``."""
-    L = jnp.linalg.cholesky(K)
-    alpha = cho_solve((L, True), r)
-    return (-0.5 * jnp.dot(r, alpha) - jnp.sum(jnp.log(jnp.diagonal(L)))
-            - 0.5 * n * math.log(2.0 * math.pi))
+    L, Linv = _factor(K)
+    return _lml_value(L, Linv, r, n)[0]
 
 
 def _lml_gram_fwd(K, r, n):
-    L = jnp.linalg.cholesky(K)
-    alpha = cho_solve((L, True), r)
-    val = (-0.5 * jnp.dot(r, alpha) - jnp.sum(jnp.log(jnp.diagonal(L)))
-           - 0.5 * n * math.log(2.0 * math.pi))
-    return val, (L, alpha, n)
+    L, Linv = _factor(K)
+    val, alpha = _lml_value(L, Linv, r, n)
+    return val, (Linv, alpha, n)
 
 
 def _lml_gram_bwd(res, g):
-    L, alpha, n = res
-    Linv = solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    Linv, alpha, n = res
     Kinv = Linv.T @ Linv
     dK = 0.5 * g * (jnp.outer(alpha, alpha) - Kinv)  # R&W eq. 5.9
+    dK = jnp.where(jnp.isfinite(dK), dK, 0.0)
     return dK, -g * alpha, jnp.zeros_like(n)
 
 
@@ -152,13 +182,14 @@ class GPPosterior:
 
     ``params``: :class:`GPParams`; ``data``: :class:`GPData` (capacity C);
     ``chol [E, C, C]``: lower Cholesky factors of ``K + (s2_n + jitter) I`` (identity on
-    padding); ``alpha [E, C]``: ``K^-1 (y - m)``; ``ymean [E]``: data mean of the targets;
+    padding); ``chol_inv [E, C, C]``: their inverses; ``alpha [E, C]``: ``K^-1 (y - m)``; ``ymean [E]``: data mean of the targets;
     ``jitter``: static diagonal jitter.
     """
 
     params: GPParams
     data: GPData
     chol: jnp.ndarray
+    chol_inv: jnp.ndarray
     alpha: jnp.ndarray
     ymean: jnp.ndarray
     jitter: float = static_field()
@@ -172,17 +203,22 @@ def condition(params: GPParams, data: GPData, jitter: float | None = None) -> GP
     R = _residuals(params, X, data.Y, mask, ymean)
     K = jax.vmap(_gram, in_axes=(0, 0, None, None, None))(
         params.kernel, params.log_noise, X, mask, jitter)
-    L = jnp.linalg.cholesky(K)
-    alpha = jax.vmap(lambda l, r: cho_solve((l, True), r), in_axes=(0, 1))(L, R)
-    return GPPosterior(params, data, L, alpha, ymean, jitter)
+    L, Linv = jax.vmap(_factor)(K)
+    alpha = _alpha(Linv, R)
+    return GPPosterior(params, data, L, Linv, alpha, ymean, jitter)
 
 
-def _refresh_alpha(post: GPPosterior, data: GPData, chol) -> GPPosterior:
+def _alpha(Linv, R):
+    """``K^-1 r`` per output from ``Linv [E, C, C]`` and ``R [C, E]`` -> ``[E, C]``."""
+    return jax.vmap(lambda li, r: li.T @ (li @ r), in_axes=(0, 1))(Linv, R)
+
+
+def _refresh_alpha(post: GPPosterior, data: GPData, chol, chol_inv) -> GPPosterior:
     X, mask = _masked_inputs(data)
     ymean = data_mean(data)
     R = _residuals(post.params, X, data.Y, mask, ymean)
-    alpha = jax.vmap(lambda l, r: cho_solve((l, True), r), in_axes=(0, 1))(chol, R)
-    return GPPosterior(post.params, data, chol, alpha, ymean, post.jitter)
+    return GPPosterior(post.params, data, chol, chol_inv, _alpha(chol_inv, R), ymean,
+                       post.jitter)
 
 
 def append(post: GPPosterior, x, y) -> GPPosterior:
@@ -196,17 +232,20 @@ def append(post: GPPosterior, x, y) -> GPPosterior:
     x = jnp.asarray(x, data.X.dtype)
     X, mask = _masked_inputs(data)
 
-    def new_factor(kernel, log_noise, L):
+    def new_factor(kernel, log_noise, L, Linv):
         k = jnp.where(mask, kernel(X, x[None])[:, 0], 0.0)
         kss = kernel.diag(x[None])[0] + jnp.exp(log_noise) + post.jitter
-        l = solve_triangular(L, k, lower=True)
+        l = Linv @ k  # L^-1 k (zero beyond row n: L is the identity there)
         d = jnp.sqrt(jnp.maximum(kss - jnp.dot(l, l), post.jitter))
-        row = l.at[n].set(d, mode="drop")
-        return L.at[n].set(row, mode="drop")
+        L = L.at[n].set(l.at[n].set(d, mode="drop"), mode="drop")
+        # row n of the new inverse: [-(l^T L^-1) / d, 1 / d, 0 ...]
+        row = (-(l @ Linv) / d).at[n].set(1.0 / d, mode="drop")
+        Linv = Linv.at[n].set(row, mode="drop")
+        return L, Linv
 
-    chol = jax.vmap(new_factor)(post.params.kernel, post.params.log_noise, post.chol)
-    chol = jnp.where(n < C, chol, post.chol)
-    return _refresh_alpha(post, data_add(data, x, y), chol)
+    chol, chol_inv = jax.vmap(new_factor)(post.params.kernel, post.params.log_noise,
+                                          post.chol, post.chol_inv)
+    return _refresh_alpha(post, data_add(data, x, y), chol, chol_inv)
 
 
 def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
@@ -235,10 +274,10 @@ def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool =
     X, mask = _masked_inputs(post.data)
     mean0 = post.params.mean(Xs, post.ymean)  # [M, E]
 
-    def one(kernel, log_noise, L, alpha):
+    def one(kernel, log_noise, Linv, alpha):
         Ks = jnp.where(mask[None, :], kernel(Xs, X), 0.0)  # [M, C]
         mu = Ks @ alpha
-        V = solve_triangular(L, Ks.T, lower=True)  # [C, M]
+        V = Linv @ Ks.T  # L^-1 k*, [C, M]
         noise = jnp.exp(log_noise) if include_noise else 0.0
         if full_cov:
             cov = kernel(Xs, Xs) - V.T @ V
@@ -246,7 +285,8 @@ def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool =
         var = kernel.diag(Xs) - jnp.sum(V * V, axis=0)
         return mu, jnp.maximum(var, 0.0) + noise
 
-    mu, second = jax.vmap(one)(post.params.kernel, post.params.log_noise, post.chol, post.alpha)
+    mu, second = jax.vmap(one)(post.params.kernel, post.params.log_noise, post.chol_inv,
+                               post.alpha)
     mean = mean0 + mu.T
     if full_cov:
         return mean, second

@@ -63,7 +63,7 @@ class SquaredExpARD(Kernel):
 
     @classmethod
     def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "SquaredExpARD":
-        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype), (dim,))
+        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
         return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
 
     def __call__(self, X1, X2):
@@ -88,7 +88,7 @@ class Matern52ARD(Kernel):
 
     @classmethod
     def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "Matern52ARD":
-        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype), (dim,))
+        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
         return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
 
     def __call__(self, X1, X2):
@@ -114,7 +114,7 @@ class ConstantKernel(Kernel):
 
     @classmethod
     def create(cls, value=1.0, dtype=None) -> "ConstantKernel":
-        return cls(jnp.log(jnp.asarray(value, dtype=dtype)))
+        return cls(jnp.log(jnp.asarray(value, dtype=dtype or jnp.zeros(()).dtype)))
 
     def __call__(self, X1, X2):
         return jnp.full((X1.shape[0], X2.shape[0]), jnp.exp(self.log_value), dtype=X1.dtype)

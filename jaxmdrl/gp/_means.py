@@ -66,7 +66,7 @@ class ConstantMean(Mean):
 
     @classmethod
     def create(cls, num_outputs: int = 1, value=0.0, dtype=None) -> "ConstantMean":
-        return cls(jnp.broadcast_to(jnp.asarray(value, dtype=dtype), (num_outputs,)))
+        return cls(jnp.broadcast_to(jnp.asarray(value, dtype=dtype or jnp.zeros(()).dtype), (num_outputs,)))
 
     def trainable(self, X, num_outputs: int):
         return jnp.broadcast_to(self.value[None, :], (X.shape[0], num_outputs)).astype(X.dtype)

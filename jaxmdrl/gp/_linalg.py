@@ -1,0 +1,45 @@
+"""Dense linear algebra built from Cholesky and matrix products only.
+
+On XLA:CPU (jax 0.10) a triangular solve with a matrix right-hand side runs at about
+1 GFLOP/s (8 ms for 200 x 200), a hundred times slower than a matrix product, so the
+GP never calls it: it keeps the inverse of its Cholesky factor, computed by the
+recursive block formula below (the scheme of LAPACK's ``trtri``; Higham, *Accuracy and
+Stability of Numerical Algorithms*, 2nd ed., sec. 14.2), as batched matrix products.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def tril_inverse(L):
+    """Inverse of a lower-triangular ``L [C, C]`` with nonzero diagonal -> ``[C, C]``.
+
+    Blocks of size s are merged in pairs, level by level: for
+    ``[[A, 0], [B, D]]`` the inverse is ``[[A^-1, 0], [-D^-1 B A^-1, D^-1]]``; every level
+    is one batched matrix product over all pairs, ``ceil(log2 C)`` levels.
+    """
+    C = L.shape[-1]
+    P = 1
+    while P < C:
+        P *= 2
+    if P != C:
+        Lp = jnp.eye(P, dtype=L.dtype).at[:C, :C].set(L)
+    else:
+        Lp = L
+    inv = (1.0 / jnp.diagonal(Lp)).reshape(P, 1, 1)  # inverses of the diagonal blocks
+    s = 1
+    while s < P:
+        nb = P // (2 * s)
+        x = Lp.reshape(nb, 2, s, nb, 2, s)
+        i = jnp.arange(nb)
+        B = x[i, 1, :, i, 0, :]  # [nb, s, s] lower-left block of each diagonal 2s-block
+        A_inv = inv[0::2]
+        D_inv = inv[1::2]
+        off = -D_inv @ B @ A_inv
+        top = jnp.concatenate([A_inv, jnp.zeros_like(A_inv)], axis=2)
+        bottom = jnp.concatenate([off, D_inv], axis=2)
+        inv = jnp.concatenate([top, bottom], axis=1)  # [nb, 2s, 2s]
+        s *= 2
+    out = inv[0]
+    return out[:C, :C] if P != C else out
