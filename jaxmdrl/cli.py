@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from jaxmdrl.utils import quiet_import_mjx
+
+    quiet_import_mjx()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

@@ -106,3 +106,20 @@ def load_npz(path: str, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]
     missing = [k for k in required if k not in out]
     check(not missing, f"{path!r} lacks array(s) {missing}; it has {sorted(out)}")
     return out
+
+
+def quiet_import_mjx():
+    """Import ``mujoco.mjx`` without its stdout line about the optional ``warp`` backend.
+
+    mujoco-mjx prints "Failed to import warp: ..." to stdout when NVIDIA Warp is absent
+    (it is optional; jaxmdrl uses the JAX backend), which would pollute every command.
+    """
+    import contextlib
+    import io
+    import sys
+
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
