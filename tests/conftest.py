@@ -24,6 +24,10 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update("jax_debug_key_reuse", True)
 
+from jaxmdrl.utils import quiet_import_mjx  # noqa: E402
+
+quiet_import_mjx()
+
 
 def pytest_collection_modifyitems(config, items):
     if os.environ.get("JAXMDRL_X64_SUBSET") == "1":
