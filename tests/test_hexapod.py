@@ -243,3 +243,71 @@ def test_evaluate_interface(damaged_batch):
         H.evaluate(g, backend="gpu")
     assert backends.resolve_backend("auto") == ("native" if jax.default_backend() == "cpu"
                                                 else "mjx")
+
+
+# ----------------------------------------------------------------------------------------------
+# the brax Env wrapper
+
+
+def test_brax_env_steps_like_direct_mjx():
+    """reset + 3 env steps (2 physics frames each) against hand-written MJX stepping of the
+    same controls, in one compiled program, and against MuJoCo C (float64) for good measure."""
+    from mujoco import mjx
+
+    env = H.brax_env(n_frames=2)
+    assert env.action_size == 18 and env.observation_size == 47
+    mj = H.config_model(H.HexapodConfig())
+    m = mjx.put_model(mj)
+    lo, hi = mj.actuator_ctrlrange[:, 0], mj.actuator_ctrlrange[:, 1]
+    actions = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 18)), jnp.float32)
+    ctrls = (lo + hi) / 2 + (hi - lo) / 2 * np.asarray(actions, np.float64)   # [3, 18]
+
+    @jax.jit
+    def both(key, actions, ctrls):
+        s0 = env.reset(key)
+
+        def env_step(s, a):
+            s = env.step(s, a)
+            return s, (s.pipeline_state.qpos, s.obs, s.reward, s.done)
+
+        _, env_out = jax.lax.scan(env_step, s0, actions)
+
+        def direct(d, c):
+            d = mjx.step(m, d.replace(ctrl=c))
+            d = mjx.step(m, d.replace(ctrl=c))
+            return d, d.qpos
+
+        _, qpos = jax.lax.scan(direct, s0.pipeline_state, ctrls.astype(jnp.float32))
+        return env_out, qpos, s0.pipeline_state.qpos
+
+    (env_qpos, obs, reward, done), qpos, qpos0 = both(jax.random.key(0), actions, ctrls)
+    np.testing.assert_allclose(np.asarray(env_qpos), np.asarray(qpos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(obs[:, :23]), np.asarray(qpos[:, 2:]), atol=1e-6)
+    x = np.concatenate([[float(qpos0[0])], np.asarray(qpos[:, 0], np.float64)])
+    np.testing.assert_allclose(np.asarray(reward), np.diff(x) / 0.03, rtol=1e-4, atol=1e-4)
+    assert not np.asarray(done).any()
+    # MuJoCo C from the same start, same controls
+    d = mujoco.MjData(mj)
+    d.qpos[:] = np.asarray(qpos0, np.float64)
+    for k in range(3):
+        d.ctrl[:] = ctrls[k]
+        mujoco.mj_step(mj, d)
+        mujoco.mj_step(mj, d)
+        np.testing.assert_allclose(np.asarray(qpos[k]), d.qpos, atol=1e-4)
+
+
+def test_native_backend_inside_jit_and_vmap():
+    """The host-callback path gives exactly the direct native results, also vmapped over
+    damages (as IT&E vmaps damages x seeds)."""
+    cfg = H.HexapodConfig(episode_s=1.0)
+    g = H.random_genotypes(jax.random.key(5), 4)
+    dmg = H.stack_damages([H.remove_leg(1), H.weaken_joint(3, 0.5)])
+    run = jax.jit(jax.vmap(H.evaluate_fn(cfg, backend="native"), in_axes=(None, 0)))
+    out = run(g, dmg)
+    for k in range(2):
+        want = H.evaluate_outcome(g, jax.tree.map(lambda x: x[k], dmg), backend="native",
+                                  config=cfg)
+        np.testing.assert_array_equal(np.asarray(out.xy[k]), np.asarray(want.xy))
+        np.testing.assert_array_equal(np.asarray(out.duty[k]), np.asarray(want.duty))
+        np.testing.assert_array_equal(np.asarray(out.valid[k]), np.asarray(want.valid))
+    assert float(out.duty[0, :, 1].max()) == 0.0      # leg 1 removed in the first damage

@@ -108,9 +108,7 @@ def rollout_summary(spec: RolloutSpec, params: Any, edit: Any = None, backend: s
       edit: pytree of arrays for ``spec.edit_fn`` (one edit for all rollouts), or with a leading
         axis B (one edit per rollout, ``batch_edit=True``), or None.
       backend: "auto" | "mjx" | "native".
-      batch_edit: whether ``edit`` has a leading batch axis; default: inferred (True when every
-        leaf's leading dimension is B and ``edit`` has more dims than one unbatched edit would
-        is not decidable in general, so the caller should pass it; None means False).
+      batch_edit: whether ``edit`` has a leading batch axis B (None: False).
     Returns:
       dict feature name -> reduced array [B, ...] (float32 on MJX, float32 from native too so
       that both backends return the same dtypes).
@@ -361,3 +359,56 @@ def _native_summary(spec, params, edit, batch_edit):
             state, sens = pool.rollout(models, datas, init, ctrl, nstep=spec.nstep)
         outs.append(summarise(state, sens))
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *outs)
+
+
+# ----------------------------------------------------------------------------------------------
+# the native backend inside jit (host callback)
+
+
+def _summary_shapes(spec: RolloutSpec, B: int) -> dict:
+    m = spec.model
+    feats = jax.eval_shape(spec.feature_fn, jnp.zeros(m.nq, jnp.float32),
+                           jnp.zeros(m.nv, jnp.float32), jnp.zeros(m.nsensordata, jnp.float32))
+    return {k: jax.ShapeDtypeStruct((B,) + v.shape,
+                                    bool if spec.reductions[k] == "any_nonfinite" else jnp.float32)
+            for k, v in feats.items()}
+
+
+def native_callback_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
+    """``(params [B...], edit) -> dict [B, ...]`` running the native backend from inside ``jit``.
+
+    Uses ``jax.pure_callback``: the simulation runs on the host's thread pool while the
+    surrounding program waits (no gradients). Under ``vmap`` the extra leading axes of the
+    arguments are looped over on the host, one batched native call each.
+    """
+    def run(params, edit):
+        leaves = jax.tree.leaves(params)
+        B = int(leaves[0].shape[0])
+        shapes = _summary_shapes(spec, B)
+
+        def host(params, edit):
+            lead = np.shape(jax.tree.leaves(params)[0])[:-np.ndim(leaves[0])]
+            n = int(np.prod(lead)) if lead else 1
+            flat_p = jax.tree.map(lambda x: np.reshape(x, (n,) + np.shape(x)[len(lead):]), params)
+            flat_e = jax.tree.map(lambda x: np.reshape(np.broadcast_to(
+                x, lead + np.shape(x)[len(lead):]), (n,) + np.shape(x)[len(lead):]), edit)
+            outs = []
+            for i in range(n):
+                p_i = jax.tree.map(lambda x: x[i], flat_p)
+                e_i = jax.tree.map(lambda x: x[i], flat_e)
+                outs.append(jax.tree.map(np.asarray,
+                                         _native_summary(spec, p_i, e_i, batch_edit)))
+            return {k: np.reshape(np.stack([o[k] for o in outs]), lead + shapes[k].shape)
+                    .astype(shapes[k].dtype) for k in shapes}
+
+        return jax.pure_callback(host, shapes, params, edit, vmap_method="broadcast_all")
+
+    return run
+
+
+def rollout_fn(spec: RolloutSpec, backend: str = "auto", batch_edit: bool = False) -> Callable:
+    """The traceable batched evaluation of either backend (see :func:`mjx_rollout_fn` and
+    :func:`native_callback_fn`); ``backend`` is resolved now ("auto": native on CPU)."""
+    if resolve_backend(backend) == "mjx":
+        return mjx_rollout_fn(spec, batch_edit)
+    return native_callback_fn(spec, batch_edit)

@@ -42,6 +42,7 @@ quantity; :func:`evaluate_fn` is the pure jittable MJX version for use inside ``
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import os
@@ -87,15 +88,37 @@ class HexapodConfig:
       episode_s: episode length [s] (IT&E: 5 s; RTE actions: 3 s).
       contact_height: a foot touches the ground when its lowest point is below this [m].
       max_tilt: an episode is invalid once the torso tilts beyond this [rad] (pi/2: flipped).
+      solver_iterations, ls_iterations: override the XML's Newton solver and line-search
+        iteration counts (None: the XML's 4 and 6, the stable, backend-consistent choice).
+      torso_contact: keep the torso-floor contact pair (False only for speed studies).
     """
 
     episode_s: float = static_field(default=5.0)
     contact_height: float = static_field(default=0.004)
     max_tilt: float = static_field(default=math.pi / 2)
+    solver_iterations: int | None = static_field(default=None)
+    ls_iterations: int | None = static_field(default=None)
+    torso_contact: bool = static_field(default=True)
 
     @property
     def nstep(self) -> int:
         return int(round(self.episode_s / float(load_model().opt.timestep)))
+
+
+@functools.lru_cache(maxsize=8)
+def config_model(config: "HexapodConfig") -> mujoco.MjModel:
+    """The intact ``MjModel`` with the config's physics options applied (cached)."""
+    if config.torso_contact:
+        m = copy.copy(load_model())
+    else:
+        spec = mujoco.MjSpec.from_file(XML_PATH)
+        spec.delete([p for p in spec.pairs if p.name == "torso"][0])
+        m = spec.compile()
+    if config.solver_iterations is not None:
+        m.opt.iterations = int(config.solver_iterations)
+    if config.ls_iterations is not None:
+        m.opt.ls_iterations = int(config.ls_iterations)
+    return m
 
 
 # ----------------------------------------------------------------------------------------------
@@ -335,7 +358,7 @@ def _ctrl_fn(params, t):
 @functools.lru_cache(maxsize=16)
 def rollout_spec(config: HexapodConfig = HexapodConfig()) -> _backends.RolloutSpec:
     """The backend-independent rollout description of the hexapod (cached per config)."""
-    m = load_model()
+    m = config_model(config)
     feature_fn, reductions = _features(config)
     qpos0 = m.qpos0.copy()
     qpos0[2] = STAND_HEIGHT
@@ -354,6 +377,12 @@ def _outcome(config: HexapodConfig, s: dict, damage: Damage) -> HexapodOutcome:
                           arc=arc.astype(x.dtype),
                           duty=s["contact"] * (1.0 - damage.leg_removed).astype(s["contact"].dtype),
                           valid=valid)
+
+
+@jax.jit
+def _tables(genotypes: jax.Array) -> jax.Array:
+    """Joint tables [B, 100, 18] of genotypes [B, 36] (clipped to [0, 1])."""
+    return jax.vmap(joint_table)(jnp.clip(genotypes, 0.0, 1.0).astype(jnp.float32))
 
 
 def _check_genotypes(genotypes) -> jax.Array:
@@ -381,7 +410,7 @@ def evaluate_outcome(genotypes, damage: Damage | str | None = None, backend: str
     if batched:
         check(dmg.leg_removed.shape[0] == g.shape[0],
               f"a batch of damages must have B = {g.shape[0]} rows, got {dmg.leg_removed.shape[0]}")
-    tables = jax.vmap(joint_table)(jnp.clip(g, 0.0, 1.0).astype(jnp.float32))
+    tables = _tables(g)
     s = _backends.rollout_summary(rollout_spec(config), tables, dmg, backend=backend,
                                   batch_edit=batched)
     return _outcome(config, s, dmg)
@@ -406,14 +435,18 @@ def evaluate(genotypes, damage: Damage | str | None = None, backend: str = "auto
     return o.arc, o.xy, o.valid
 
 
-def evaluate_fn(config: HexapodConfig = HexapodConfig(), batch_damage: bool = False):
-    """Pure jittable MJX evaluation ``(genotypes [B, 36], damage) -> HexapodOutcome``.
+def evaluate_fn(config: HexapodConfig = HexapodConfig(), batch_damage: bool = False,
+                backend: str = "mjx"):
+    """Traceable evaluation ``(genotypes [B, 36], damage) -> HexapodOutcome``.
 
     For use inside a caller's ``jit`` / ``vmap`` (e.g. IT&E's adaptation loop with the
-    simulated damaged robot as the "real" robot). ``batch_damage`` = the damage has axis B.
+    simulated damaged robot as the "real" robot). ``batch_damage``: the damage has axis B.
+    ``backend="mjx"`` is pure JAX (differentiable, the GPU path); ``"native"`` runs MuJoCo C
+    through ``jax.pure_callback`` (the fast path on a CPU; no gradients); ``"auto"`` picks
+    native on a CPU. Under ``vmap`` (e.g. over damages and seeds) both work.
     """
     spec = rollout_spec(config)
-    fn = _backends.mjx_rollout_fn(spec, batch_edit=batch_damage)
+    fn = _backends.rollout_fn(spec, backend, batch_edit=batch_damage)
 
     def run(genotypes: jax.Array, damage: Damage) -> HexapodOutcome:
         tables = jax.vmap(joint_table)(jnp.clip(genotypes, 0.0, 1.0).astype(jnp.float32))
@@ -435,3 +468,33 @@ def tripod_genotype() -> np.ndarray:
         g[leg, 0] = (1.0, 0.5 * group, 0.5)
         g[leg, 1] = (1.0, (0.5 * group + 0.25) % 1.0, 0.5)
     return g.reshape(-1)
+
+
+def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2):
+    """The intact hexapod as a brax ``Env`` (``jaxmdrl.envs.brax_env.MJXEnv``).
+
+    Action [18] in [-1, 1] onto the servo target ranges (hip +-pi/8, knee/ankle +-pi/4 rad);
+    control period ``n_frames`` x 0.015 s; reward = forward torso velocity over the step
+    [m/s]; done once the torso tilts beyond ``config.max_tilt``; observation [47] = qpos
+    without the torso's x-y (height, quaternion, 18 joint angles) then qvel [24].
+    """
+    from jaxmdrl.envs.brax_env import MJXEnv
+
+    m = config_model(config)
+    qpos0 = m.qpos0.copy()
+    qpos0[2] = STAND_HEIGHT
+    dt = float(m.opt.timestep) * n_frames
+    cos_max = math.cos(config.max_tilt)
+
+    def reward_fn(d0, d1, action):
+        return (d1.qpos[0] - d0.qpos[0]) / dt
+
+    def done_fn(d):
+        x, y = d.qpos[4], d.qpos[5]
+        return (1.0 - 2.0 * (x * x + y * y)) <= cos_max
+
+    def obs_fn(d):
+        return jnp.concatenate([d.qpos[2:], d.qvel])
+
+    return MJXEnv(m, reward_fn, obs_fn=obs_fn, done_fn=done_fn, n_frames=n_frames,
+                  action_mode="unit", qpos0=qpos0)
