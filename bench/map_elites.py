@@ -126,6 +126,44 @@ def qdax_run(batch: int, evals: int, seed: int = 0):
             "evals": iters * batch, "version": getattr(qdax, "__version__", None)}
 
 
+def ite_rows(rec: Recorder, seeds: int) -> None:
+    """IT&E on the shipped map, 6 leg removals x seeds, every trial simulated by MJX inside
+    one jitted, vmapped call (the GPU path), against the same replicates run by a host
+    loop of native MuJoCo trials around jitted BO steps."""
+    from jaxmdrl.commands.ite import shipped_map_path
+    from jaxmdrl.envs import hexapod
+    from jaxmdrl.methods import ite
+
+    state, _, _ = qd.load_archive(shipped_map_path())
+    archive = state.archive
+    damages = hexapod.stack_damages([hexapod.remove_leg(k) for k in range(6)])
+    config = ite.ITEConfig(obs_noise=0.05)
+    keys = lambda: jax.random.split(jax.random.key(0), 6 * seeds).reshape(6, seeds)  # noqa
+    t0 = time.perf_counter()
+    tr = jax.block_until_ready(ite.adapt_replicates_mjx(keys(), archive, damages, config))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tr = jax.device_get(ite.adapt_replicates_mjx(keys(), archive, damages, config))
+    run_s = time.perf_counter() - t0
+    trials = int(np.sum(tr["num_trials"]))
+
+    def native_loop():
+        for k in range(6):
+            def trial(g, k=k):
+                f, _, v = hexapod.evaluate(g[None], f"leg-{k}", backend="native")
+                return float(np.where(np.asarray(v), np.asarray(f), 0.0)[0])
+            for s in range(seeds):
+                ite.adapt_host(keys()[k, s], archive, trial, config)
+
+    t0 = time.perf_counter()
+    native_loop()
+    native_s = time.perf_counter() - t0
+    rec.row(f"ite-6legs-x{seeds}-mjx-in-jit", "wall_s", "lower", run_s,
+            compile_s=max(first - run_s, 0.0), peer="jaxmdrl-native-host-loop",
+            peer_value=native_s, trials=trials,
+            trials_median=float(np.median(tr["num_trials"])))
+
+
 def hexapod_rows(rec: Recorder, quick: bool) -> None:
     path = os.path.join(os.path.dirname(__file__), "hexapod_throughput.py")
     if not os.path.exists(path):
@@ -143,6 +181,8 @@ def main() -> None:
                    help="'all': shard MAP-Elites batches over every local device "
                         "(reserved for the multi-device issue; runs on one device now)")
     p.add_argument("--no-hexapod", action="store_true", help="skip the hexapod rows")
+    p.add_argument("--ite", action="store_true",
+                   help="also time IT&E with MJX inside jit (default on a GPU, not --quick)")
     args = p.parse_args()
     if args.devices == "all" and jax.device_count() > 1:
         print(f"  --devices all: {jax.device_count()} devices seen; multi-device MAP-Elites "
@@ -182,6 +222,8 @@ def main() -> None:
                 ours_evals_per_cpu_s=ob["evals_per_cpu_s"])
     if not args.no_hexapod:
         hexapod_rows(rec, args.quick)
+    if args.ite or (gpu and not args.quick):
+        ite_rows(rec, seeds=10)
     rec.finish(args.json)
 
 

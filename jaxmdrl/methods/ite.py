@@ -151,6 +151,21 @@ def mjx_objective(genotypes: jax.Array, damage, episode_s: float = 5.0) -> Calla
     return objective
 
 
+def adapt_replicates_mjx(keys: jax.Array, archive: MapElitesArchive, damages,
+                         config: ITEConfig = ITEConfig()):
+    """All replicates with the trials simulated by MJX inside the one compiled call:
+    ``keys [K, S]``, ``damages`` a batch of K :class:`jaxmdrl.envs.hexapod.Damage`
+    (``stack_damages``); each trial step simulates the K x S chosen gaits as one batch.
+    Returns the trace of :func:`adapt` with leading axes ``[K, S]``."""
+    def one(key, damage):
+        return adapt(key, archive, mjx_objective(archive.genotypes, damage, config.episode_s),
+                     config)[1]
+
+    per_damage = lambda keys_k, damage_k: jax.vmap(one, in_axes=(0, None))(  # noqa: E731
+        keys_k, damage_k)
+    return jax.jit(jax.vmap(per_damage))(keys, damages)
+
+
 def adapt_host(key: jax.Array, archive: MapElitesArchive, evaluate: Callable,
                config: ITEConfig = ITEConfig(), on_trial: Callable | None = None):
     """IT&E with a host-side trial ``evaluate(genotype [36] np.ndarray) -> distance``
