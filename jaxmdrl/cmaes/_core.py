@@ -12,8 +12,9 @@ H = ``config.history`` (ring buffer of per-generation f statistics), R =
 Bounds are handled by a transformation (genotype -> phenotype), as pycma's
 ``BoundTransform``: CMA-ES works on an unbounded genotype, the objective is evaluated at
 ``to_bounds(genotype)`` which lies in ``[lower, upper]``. The map is the identity in the
-interior, quadratic in a margin ``a = min((u - l) / 2, (1 + |bound|) / 20)`` next to each
-bound and periodic (reflecting) outside, so it is continuous, has a continuous first
+interior, quadratic in a margin ``a = min((u - l) / 2, 0.05 max(|bound|, 1))`` next to
+each bound and periodic (reflecting) outside (pycma's default
+``BoxConstraintsLinQuadTransformation``, which the tests compare against), so it is continuous, has a continuous first
 derivative, and the box is reached from every genotype. ``-inf`` / ``inf`` bounds leave a
 coordinate free.
 """
@@ -76,18 +77,32 @@ class CMAESConfig:
         (Hansen 2011, "Injecting external solutions into CMA-ES").
       uncertainty: UH-CMA-ES (Hansen, Niederberger, Guzzella, Koumoutsakos, IEEE TEC
         2009): re-evaluate ~max(0.1 lam, 2) members each generation, compute the rank
-        change measure s (their eq. 2), smooth it with ``uh_cs`` and multiply sigma by
-        ``uh_alpha`` while noise dominates (s > 0).
+        change measure s (their eq. 2), smooth it with ``uh_cs`` and apply
+        ``uh_treatment`` while noise dominates (s > 0). ``minimize`` averages
+        ``state.uh_num_evals`` evaluations per candidate; with ask/tell, do the same.
       uh_theta, uh_cs, uh_alpha: UH constants (paper: 0.2, 0.3, 1 + 2 / (D + 10); 0 for
         uh_alpha means that default).
       uh_rate: fraction of lam re-evaluated (paper r_lam = max(0.1, 2 / lam)).
+      uh_treatment: what UH increases while s > 0: ``"evals"`` (default; the number of
+        evaluations averaged per candidate, t_eval *= uh_alpha up to ``uh_max_evals``,
+        and t_eval /= uh_alpha ** 0.25 while s <= 0, down to 1; only with a noisy f),
+        ``"sigma"`` (sigma *= uh_alpha, the paper's alternative and libcmaes' choice) or
+        ``"both"`` (pycma's NoiseHandler). Measured on a sphere with additive noise, the
+        sigma treatment alone does not lower the reachable f (C shrinks as sigma grows,
+        the product stays noise-limited); averaging does.
+      uh_max_evals: most evaluations averaged per candidate (``state.uh_num_evals``).
       tolfun, tolfunhist, tolx, tolcondition, tolupsigma: restart tolerances (pycma
         defaults). ``tolcondition`` is capped at 10 / eps of the dtype (8e7 in float32),
         the condition number an eigendecomposition still resolves.
       stagnation: enable the stagnation criterion.
       history: H, capacity of the per-generation f history (stagnation window).
-      eigen_every: 0 = lazy eigendecomposition every max(1, 1 / (10 D (c1 + cmu)))
-        generations (as pycma); k > 0 = every k generations (1 = the tutorial).
+      eigen_every: 0 = lazy eigendecomposition every max(1, floor(0.5 / (D (c1 + cmu))))
+        generations (pycma's lazy gap; the tutorial's B.2 suggests 1 / (10 D (c1 +
+        cmu))); k > 0 = every k generations (1 = exactly the tutorial). The eigh of C is
+        the dominant cost of a generation for D >= 20 on a CPU.
+      noeffect: multiplier of the no-effect-axis / no-effect-coordinate steps (pycma:
+        0.1 sigma d_i b_i and 0.2 sigma sqrt(C_ii)); None = 1 in float64 and 10 in
+        float32, whose mean still moves usefully at steps of a few ulps.
     """
 
     dim: int = static_field()
@@ -102,6 +117,8 @@ class CMAESConfig:
     uh_cs: float = static_field(default=0.3)
     uh_alpha: float = static_field(default=0.0)
     uh_rate: float = static_field(default=0.1)
+    uh_treatment: str = static_field(default="evals")
+    uh_max_evals: int = static_field(default=16)
     tolfun: float = static_field(default=1e-11)
     tolfunhist: float = static_field(default=1e-12)
     tolx: float = static_field(default=1e-11)
@@ -110,6 +127,7 @@ class CMAESConfig:
     stagnation: bool = static_field(default=True)
     history: int = static_field(default=0)
     eigen_every: int = static_field(default=0)
+    noeffect: float | None = static_field(default=None)
 
     # ---- derived static sizes --------------------------------------------------------
     @property
@@ -134,9 +152,13 @@ class CMAESConfig:
     @property
     def rcap(self) -> int:
         """R, static number of rows re-evaluated when ``uncertainty`` is on."""
+        return self.rcap_for(self.pmax)
+
+    def rcap_for(self, P: int) -> int:
+        """R for a population capacity P."""
         if not self.uncertainty:
             return 0
-        return int(min(self.pmax, max(math.ceil(self.uh_rate * self.pmax) + 1, 3)))
+        return int(min(P, max(math.ceil(self.uh_rate * P) + 1, 3)))
 
     def validate(self) -> "CMAESConfig":
         check(self.dim >= 1, f"CMA-ES needs dim >= 1, got {self.dim}")
@@ -144,6 +166,9 @@ class CMAESConfig:
         check(self.restarts in ("none", "ipop", "bipop"),
               f"restarts must be 'none', 'ipop' or 'bipop', got {self.restarts!r}")
         check(self.max_restarts >= 0, "max_restarts must be >= 0")
+        check(self.uh_treatment in ("sigma", "evals", "both"),
+              f"uh_treatment must be 'sigma', 'evals' or 'both', got {self.uh_treatment!r}")
+        check(self.uh_max_evals >= 1, "uh_max_evals must be >= 1")
         return self
 
 
@@ -157,6 +182,8 @@ class CMAESState:
     generation of the last eigendecomposition; popsize [] active lam (<= P); lower,
     upper [D] bounds (inf = none); population [P, D] genotypes of the last ``ask``;
     num_reeval [] active re-evaluated rows (UH); noise_s [] smoothed rank-change measure;
+    uh_evals [] UH's continuous evaluation multiplier t_eval, uh_num_evals [] = round(
+    t_eval), the number of evaluations to average per candidate in the next generation;
     best_x [D] best-ever phenotype, best_geno [D] its genotype, best_f [] its value;
     best_f_restart [] best value of this restart; evals [] evaluations so far (all
     restarts), generations [] generations so far (all restarts); restarts [] number of
@@ -181,6 +208,8 @@ class CMAESState:
     population: jax.Array
     num_reeval: jax.Array
     noise_s: jax.Array
+    uh_evals: jax.Array
+    uh_num_evals: jax.Array
     best_x: jax.Array
     best_geno: jax.Array
     best_f: jax.Array
@@ -200,7 +229,7 @@ class CMAESState:
 
 # --- strategy parameters (tutorial Table 1), traced in lam ------------------------------
 
-def _strategy_params(config: CMAESConfig, lam, dtype):
+def _strategy_params(config: CMAESConfig, lam, dtype, P: int | None = None):
     """Weights [P] (by rank, zero beyond lam) and the scalar constants for population lam.
 
     Tutorial Table 1 / eqs. (49)-(58): w'_i = ln((lam + 1) / 2) - ln i, mu = floor(lam/2),
@@ -208,7 +237,7 @@ def _strategy_params(config: CMAESConfig, lam, dtype):
     min(alpha_mu^-, alpha_mueff^-, alpha_posdef^-) / sum |w'^-|.
     """
     n = float(config.dim)
-    P = config.pmax
+    P = config.pmax if P is None else P
     lam_f = lam.astype(dtype)
     i = jnp.arange(1, P + 1, dtype=dtype)
     in_pop = i <= lam_f
@@ -249,14 +278,14 @@ def to_bounds(x, lower, upper):
     """Phenotype in [lower, upper] of genotype ``x`` [..., D] (lin-quad periodic map).
 
     Identity on [l + a_l, u - a_u], quadratic on the margins, reflected periodically
-    outside (period 2 (u - l + a_l + a_u)), where a_l = min((u - l) / 2, (1 + |l|) / 20)
-    and a_u likewise; infinite bounds leave the coordinate as it is.
+    outside (period 2 (u - l + a_l + a_u)), where a_l = min((u - l) / 2,
+    0.05 max(|l|, 1)) and a_u likewise; infinite bounds leave the coordinate as it is.
     """
     finite = jnp.isfinite(lower) & jnp.isfinite(upper)
     lo = jnp.where(finite, lower, -1.0)
     up = jnp.where(finite, upper, 1.0)
-    al = jnp.minimum((up - lo) / 2.0, (1.0 + jnp.abs(lo)) / 20.0)
-    au = jnp.minimum((up - lo) / 2.0, (1.0 + jnp.abs(up)) / 20.0)
+    al = jnp.minimum((up - lo) / 2.0, 0.05 * jnp.maximum(jnp.abs(lo), 1.0))
+    au = jnp.minimum((up - lo) / 2.0, 0.05 * jnp.maximum(jnp.abs(up), 1.0))
     # shift into one period [lo - al, lo - al + 2 (up - lo + al + au)) and reflect
     width = up - lo + al + au
     t = jnp.mod(x - (lo - al), 2.0 * width)
@@ -269,8 +298,12 @@ def to_bounds(x, lower, upper):
 
 # --- init / ask / tell -----------------------------------------------------------------
 
-def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None) -> CMAESState:
+def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None,
+         capacity: int | None = None) -> CMAESState:
     """Initial state: mean x0 [D], step size sigma0 [], C = I, zero paths.
+
+    ``capacity`` (static, default ``config.max_popsize``) is P, the number of rows of
+    the population array; the active population size lam0 must fit in it.
 
     ``lower`` / ``upper`` [D] or scalars give box bounds (default none). x0 is the
     *phenotype* start point; with bounds it must lie inside the box (checked when
@@ -288,7 +321,8 @@ def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None) -> CMAESState:
         jnp.asarray(lower, dtype), (D,))
     upper = jnp.full((D,), jnp.inf, dtype) if upper is None else jnp.broadcast_to(
         jnp.asarray(upper, dtype), (D,))
-    P, H = config.pmax, config.hcap
+    P, H = (config.pmax if capacity is None else int(capacity)), config.hcap
+    check(P >= config.lam0, f"capacity {P} is below the population size {config.lam0}")
     lam = jnp.asarray(config.lam0, jnp.int32)
     zero_i = jnp.asarray(0, jnp.int32)
     inf = jnp.asarray(jnp.inf, dtype)
@@ -298,7 +332,8 @@ def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None) -> CMAESState:
         eigvals_sqrt=jnp.ones((D,), dtype), p_sigma=jnp.zeros((D,), dtype),
         p_c=jnp.zeros((D,), dtype), gen=zero_i, eigen_gen=zero_i, popsize=lam,
         lower=lower, upper=upper, population=jnp.broadcast_to(x0, (P, D)),
-        num_reeval=zero_i, noise_s=jnp.asarray(0.0, dtype), best_x=to_bounds(x0, lower, upper),
+        num_reeval=zero_i, noise_s=jnp.asarray(0.0, dtype), uh_evals=jnp.asarray(1.0, dtype),
+        uh_num_evals=jnp.asarray(1, jnp.int32), best_x=to_bounds(x0, lower, upper),
         best_geno=x0, best_f=inf, best_f_restart=inf, evals=zero_i, generations=zero_i,
         restarts=zero_i, x0=x0, sigma0=sigma0, hist_best=jnp.full((H,), jnp.inf, dtype),
         hist_median=jnp.full((H,), jnp.inf, dtype), stop=zero_i, evals_large=zero_i,
@@ -314,7 +349,7 @@ def ask(key, state: CMAESState, config: CMAESConfig):
     (<= R) are to be evaluated a second time and passed to ``tell`` as
     ``fitness_reeval`` [R].
     """
-    P, D = config.pmax, config.dim
+    P, D = state.population.shape[0], config.dim
     key_z, key_reev = jax.random.split(key)
     dtype = state.mean.dtype
     z = jax.random.normal(key_z, (P, D), dtype)
@@ -331,7 +366,7 @@ def ask(key, state: CMAESState, config: CMAESConfig):
         frac = r - jnp.floor(r)
         extra = jax.random.uniform(key_reev, (), dtype) < frac
         num_reeval = jnp.clip(jnp.floor(r).astype(jnp.int32) + extra.astype(jnp.int32),
-                              1, min(config.rcap, P)).astype(jnp.int32)
+                              1, config.rcap_for(P)).astype(jnp.int32)
         num_reeval = jnp.minimum(num_reeval, state.popsize)
     state = state.replace(population=X, num_reeval=num_reeval)
     return to_bounds(X, state.lower, state.upper), state
@@ -393,7 +428,8 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
     rank-change measure adapts sigma. Also updates best-ever, evaluation counts, the f
     history and the stop bitmask.
     """
-    D, P, H = config.dim, config.pmax, config.hcap
+    D, H = config.dim, config.hcap
+    P = state.population.shape[0]
     dtype = state.mean.dtype
     lam = state.popsize
     rows = jnp.arange(P)
@@ -403,16 +439,16 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
     n_evals = lam
     s_now = jnp.asarray(0.0, dtype)
     if config.uncertainty and fitness_reeval is not None:
-        R = config.rcap
+        R = config.rcap_for(P)
         fr = jnp.asarray(fitness_reeval, dtype)
         fr = jnp.where(jnp.isnan(fr), jnp.inf, fr)
         reev = (rows < state.num_reeval) & active
         fr_full = jnp.where(reev, jnp.pad(fr, (0, P - R)), fit)
         s_now = rank_change(fit, fr_full, active, reev, config.uh_theta)
         fit = jnp.where(reev, 0.5 * (fit + fr_full), fit)
-        n_evals = lam + state.num_reeval
+        n_evals = (lam + state.num_reeval) * state.uh_num_evals
 
-    sp = _strategy_params(config, lam, dtype)
+    sp = _strategy_params(config, lam, dtype, P)
     w = sp["weights"]
     order = jnp.argsort(fit, stable=True)
     f_sorted = fit[order]
@@ -450,18 +486,23 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
     sigma = sigma * jnp.exp(c_s / d_s * (norm_ps / chi_n - 1.0))  # eq. (44)
 
     # UH-CMA-ES: smoothed rank change; increase sigma while noise dominates
-    noise_s = state.noise_s
+    noise_s, uh_evals = state.noise_s, state.uh_evals
     if config.uncertainty and fitness_reeval is not None:
         noise_s = (1.0 - config.uh_cs) * noise_s + config.uh_cs * s_now
         alpha = config.uh_alpha if config.uh_alpha > 0 else 1.0 + 2.0 / (D + 10.0)
-        sigma = jnp.where(noise_s > 0, sigma * alpha, sigma)
+        if config.uh_treatment in ("sigma", "both"):
+            sigma = jnp.where(noise_s > 0, sigma * alpha, sigma)
+        if config.uh_treatment in ("evals", "both"):
+            uh_evals = jnp.where(noise_s > 0, jnp.minimum(uh_evals * alpha, config.uh_max_evals),
+                                 jnp.maximum(uh_evals * alpha ** -0.25, 1.0))
+    uh_num_evals = jnp.clip(jnp.round(uh_evals), 1, max(config.uh_max_evals, 1)).astype(jnp.int32)
 
     # lazy eigendecomposition
     gen = state.gen + 1
     if config.eigen_every > 0:
         every = jnp.asarray(config.eigen_every, jnp.int32)
     else:
-        every = jnp.maximum(1, jnp.floor(1.0 / (10.0 * D * (c1 + cmu))).astype(jnp.int32))
+        every = jnp.maximum(1, jnp.floor(0.5 / (D * (c1 + cmu))).astype(jnp.int32))
     do_eig = (gen - state.eigen_gen) >= every
 
     def eig(C):
@@ -487,7 +528,8 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
 
     new = state.replace(
         mean=mean, sigma=sigma, C=C, B=B, eigvals_sqrt=dsq, p_sigma=p_sigma, p_c=p_c,
-        gen=gen, eigen_gen=eigen_gen, noise_s=noise_s, best_x=best_x, best_geno=best_geno,
+        gen=gen, eigen_gen=eigen_gen, noise_s=noise_s, uh_evals=uh_evals,
+        uh_num_evals=uh_num_evals, best_x=best_x, best_geno=best_geno,
         best_f=best_f, best_f_restart=jnp.minimum(f_best, state.best_f_restart),
         evals=state.evals + n_evals, generations=state.generations + 1,
         hist_best=hist_best, hist_median=hist_median)
@@ -532,8 +574,9 @@ def _stop_criteria(state: CMAESState, config: CMAESConfig, f_sorted, lam, sp):
     # no effect along a principal axis (cycled by generation) / in a coordinate
     i_ax = jnp.mod(gen, D)
     step = 0.1 * state.sigma * state.eigvals_sqrt[i_ax] * state.B[:, i_ax]
-    stop |= flag(jnp.all(state.mean + step == state.mean), STOP_NOEFFECTAXIS)
-    stop |= flag(jnp.any(state.mean + 0.2 * sd == state.mean), STOP_NOEFFECTCOORD)
+    ne = config.noeffect if config.noeffect is not None else (1.0 if dtype == jnp.float64 else 10.0)
+    stop |= flag(jnp.all(state.mean + ne * step == state.mean), STOP_NOEFFECTAXIS)
+    stop |= flag(jnp.any(state.mean + ne * 0.2 * sd == state.mean), STOP_NOEFFECTCOORD)
     # stagnation: medians of the 20 newest vs 20 oldest of a window of
     # W = 120 + 30 D / lam + 0.2 gen generations (<= H), best and median histories
     if config.stagnation:
@@ -543,11 +586,15 @@ def _stop_criteria(state: CMAESState, config: CMAESConfig, f_sorted, lam, sp):
         old_idx = jnp.mod(gen - W + k, H)
 
         def med(a, idx):
-            return jnp.median(a[idx])
+            return jnp.sort(a[idx])[10]  # upper median of 20
 
-        stag = ((gen >= W) & (gen > D * (5 + 100 / lam_f))
-                & (med(state.hist_best, new_idx) >= med(state.hist_best, old_idx))
-                & (med(state.hist_median, new_idx) >= med(state.hist_median, old_idx)))
+        def stagnated(_):
+            return ((med(state.hist_best, new_idx) >= med(state.hist_best, old_idx))
+                    & (med(state.hist_median, new_idx) >= med(state.hist_median, old_idx)))
+
+        # checked every 10th generation (the sorts are the costly part of a generation)
+        check_now = (gen >= W) & (gen > D * (5 + 100 / lam_f)) & (jnp.mod(gen, 10) == 0)
+        stag = jax.lax.cond(check_now, stagnated, lambda _: jnp.asarray(False), None)
         stop |= flag(stag, STOP_STAGNATION)
     # maxiter per restart
     maxiter = 100.0 + 150.0 * (D + 3.0) ** 2 / jnp.sqrt(lam_f)

@@ -7,7 +7,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from jaxmdrl.cmaes._core import CMAESConfig, CMAESState, _strategy_params, ask, init, tell
+from jaxmdrl.cmaes._core import CMAESConfig, CMAESState, _strategy_params, ask, init, tell, to_bounds
 from jaxmdrl.utils import check, dataclass
 
 
@@ -19,10 +19,13 @@ class CMAESResult:
     caller's sign: the maximum when ``maximize``), evals [] objective evaluations used
     (all restarts, re-evaluations included), generations [] total generations, restarts []
     restarts done, stop [] stop bitmask of the last restart (``stop_names``), reached []
-    whether ``ftarget`` was reached, state the final ``CMAESState``.
+    whether ``ftarget`` was reached, mean_x [D] the final distribution mean (phenotype;
+    the estimate to use on a noisy objective, where best_f is biased by lucky noise),
+    state the final ``CMAESState``.
     """
 
     best_x: jax.Array
+    mean_x: jax.Array
     best_f: jax.Array
     evals: jax.Array
     generations: jax.Array
@@ -69,7 +72,8 @@ def restart(key, state: CMAESState, config: CMAESConfig, mean=None) -> CMAESStat
         eigvals_sqrt=jnp.ones((D,), dtype), p_sigma=jnp.zeros((D,), dtype),
         p_c=jnp.zeros((D,), dtype), gen=jnp.zeros((), jnp.int32),
         eigen_gen=jnp.zeros((), jnp.int32), popsize=lam.astype(jnp.int32),
-        noise_s=jnp.zeros((), dtype), best_f_restart=jnp.asarray(jnp.inf, dtype),
+        noise_s=jnp.zeros((), dtype), uh_evals=jnp.ones((), dtype),
+        uh_num_evals=jnp.ones((), jnp.int32), best_f_restart=jnp.asarray(jnp.inf, dtype),
         restarts=state.restarts + 1, hist_best=jnp.full((H,), jnp.inf, dtype),
         hist_median=jnp.full((H,), jnp.inf, dtype), stop=jnp.zeros((), jnp.int32),
         evals_large=evals_large, evals_small=evals_small,
@@ -120,52 +124,96 @@ def minimize(f: Callable, x0, sigma0, key, *, config: CMAESConfig | None = None,
     max_evals = jnp.asarray(max_evals, jnp.int32)
     ftarget_int = sign * jnp.asarray(ftarget, dtype)
     uniform_restarts = restart_low is not None
+    check(ftarget is not None, "ftarget must be a number (-inf for none)")
     if uniform_restarts:
         check(restart_high is not None, "give restart_high together with restart_low")
         r_lo = jnp.broadcast_to(jnp.asarray(restart_low, dtype), (D,))
         r_hi = jnp.broadcast_to(jnp.asarray(restart_high, dtype), (D,))
     use_restarts = config.restarts != "none"
-    R = config.rcap
 
-    def evaluate(key, X):
+    def evaluate_once(key, X):
         vals = f(key, X) if noisy else f(X)
         return sign * jnp.asarray(vals, dtype).reshape(X.shape[0])
 
-    state0 = init(x0, sigma0, config, lower, upper)
+    def evaluate(key, X, num):
+        """Mean of ``num`` (traced) evaluations of X with fresh keys (UH "evals")."""
+        if not (config.uncertainty and noisy and config.uh_treatment in ("evals", "both")):
+            return evaluate_once(key, X)
 
-    def cond(carry):
-        state, _, done = carry
-        return ~done
+        def body(carry):
+            j, total, key = carry
+            key, key_j = jax.random.split(key)
+            return j + 1, total + evaluate_once(key_j, X), key
 
-    def body(carry):
-        state, key, _ = carry
-        key, key_ask, key_eval, key_reev, key_restart, key_mean = jax.random.split(key, 6)
-        X, state = ask(key_ask, state, config)
-        fit = evaluate(key_eval, X)
-        fit_re = evaluate(key_reev, X[:R]) if config.uncertainty else None
-        state = tell(state, fit, config, fitness_reeval=fit_re)
-        reached = state.best_f <= ftarget_int
-        out_of_budget = state.evals >= max_evals
-        stopped = state.stop != 0
-        if use_restarts:
-            can_restart = state.restarts < config.max_restarts
-            if uniform_restarts:
-                mean = r_lo + (r_hi - r_lo) * jax.random.uniform(key_mean, (D,), dtype)
+        _, total, _ = jax.lax.while_loop(lambda c: c[0] < num, body,
+                                         (jnp.asarray(0, jnp.int32),
+                                          jnp.zeros(X.shape[0], dtype), key))
+        return total / num.astype(dtype)
+
+    # Capacities of the stages: IPOP doubles lam at every restart, so restart r runs in
+    # its own while_loop with a population array of exactly min(lam0 2^r, P) rows (no
+    # masked rows to sample, sort and update); the last stage holds every later restart.
+    # BIPOP (random small populations) and no-restart runs are one stage of capacity P.
+    if config.restarts == "ipop":
+        caps = []
+        for r in range(config.max_restarts + 1):
+            caps.append(min(config.lam0 * 2 ** r, config.pmax))
+            if caps[-1] >= config.pmax:
+                break
+    else:
+        caps = [config.pmax]
+
+    def make_body(R):
+        def body(carry):
+            state, key, _ = carry
+            key, key_ask, key_eval, key_reev, key_restart, key_mean = jax.random.split(key, 6)
+            X, state = ask(key_ask, state, config)
+            num = state.uh_num_evals
+            fit = evaluate(key_eval, X, num)
+            fit_re = evaluate(key_reev, X[:R], num) if config.uncertainty else None
+            state = tell(state, fit, config, fitness_reeval=fit_re)
+            reached = state.best_f <= ftarget_int
+            out_of_budget = state.evals >= max_evals
+            stopped = state.stop != 0
+            if use_restarts:
+                can_restart = state.restarts < config.max_restarts
+                if uniform_restarts:
+                    mean = r_lo + (r_hi - r_lo) * jax.random.uniform(key_mean, (D,), dtype)
+                else:
+                    mean = state.x0
+                do_restart = stopped & can_restart & ~reached & ~out_of_budget
+                state = jax.lax.cond(do_restart,
+                                     lambda s: restart(key_restart, s, config, mean),
+                                     lambda s: s, state)
+                done = reached | out_of_budget | (stopped & ~can_restart)
             else:
-                mean = state.x0
-            do_restart = stopped & can_restart & ~reached & ~out_of_budget
-            state = jax.lax.cond(do_restart,
-                                 lambda s: restart(key_restart, s, config, mean),
-                                 lambda s: s, state)
-            done = reached | out_of_budget | (stopped & ~can_restart)
-        else:
-            done = reached | out_of_budget | stopped
-        return state, key, done
+                done = reached | out_of_budget | stopped
+            return state, key, done
+        return body
 
-    state, _, _ = jax.lax.while_loop(cond, body, (state0, key, jnp.asarray(False)))
-    return CMAESResult(best_x=state.best_x, best_f=sign * state.best_f, evals=state.evals,
+    state = init(x0, sigma0, config, lower, upper, capacity=caps[0])
+    carry = (state, key, jnp.asarray(False))
+    for stage, cap in enumerate(caps):
+        last = stage == len(caps) - 1
+        if stage > 0:
+            state, key, done = carry
+            carry = (_resize(state, cap), key, done)
+
+        def cond(carry, stage=stage, last=last):
+            state, _, done = carry
+            return ~done if last else (~done & (state.restarts == stage))
+
+        carry = jax.lax.while_loop(cond, make_body(config.rcap_for(cap)), carry)
+    state = carry[0]
+    return CMAESResult(best_x=state.best_x, mean_x=to_bounds(state.mean, state.lower, state.upper), best_f=sign * state.best_f, evals=state.evals,
                        generations=state.generations, restarts=state.restarts,
                        stop=state.stop, reached=state.best_f <= ftarget_int, state=state)
+
+
+def _resize(state: CMAESState, capacity: int) -> CMAESState:
+    """The same state with a population array of ``capacity`` rows (contents unused)."""
+    D = state.mean.shape[0]
+    return state.replace(population=jnp.broadcast_to(state.mean, (capacity, D)))
 
 
 def strategy_params(config: CMAESConfig, popsize: int | None = None, dtype=jnp.float32) -> dict:
