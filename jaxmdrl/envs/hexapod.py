@@ -32,12 +32,12 @@ Damages (:class:`Damage`) are array-valued model edits, so a batch of damages is
 arrays and vmaps: leg removed (its link masses and inertias scaled by 1e-4, its servos
 zeroed, its foot-floor contact disabled through a negative pair margin), tibia shortened
 (foot moved up the tibia), joint locked (servo target clamped to 0 through its control range
-and the joint's limits closed to [0, 0]),
-joint weak (servo gains kp, kv scaled).
+and the joint's limits closed to [0, 0]), joint weak (servo gains kp, kv scaled).
 
 Public entry point: :func:`evaluate` ``(genotypes [B, 36], damage, backend, episode_s, task)
 -> (fitness [B], descriptors [B, D], valid [B])``; :func:`evaluate_outcome` gives every
-quantity; :func:`evaluate_fn` is the pure jittable MJX version for use inside ``jit``.
+quantity; :func:`evaluate_fn` is the traceable version for use inside ``jit`` / ``vmap`` (MJX,
+or native MuJoCo through a host callback); :func:`brax_env` is the robot as a brax ``Env``.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ import copy
 import functools
 import math
 import os
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
