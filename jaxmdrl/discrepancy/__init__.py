@@ -1,1 +1,51 @@
-"""jaxmdrl.discrepancy"""
+"""jaxmdrl.discrepancy — find where a simulator disagrees with measured data, name the
+missing physical effect, add it to the model, and show the gap shrink.
+
+Typical use::
+
+    import mujoco
+    from jaxmdrl import discrepancy as dc
+    m = mujoco.MjModel.from_xml_path("model.xml")
+    meas = dc.load_measured("measured.npz", m)         # checked against the model
+    res = dc.analyse(m, meas)                           # replay, localise, fit, select
+    dc.write_outputs(res, meas, "model.xml", "out/")    # report.json, corrected.xml, plots
+    res.report["verdict"], res.report["effects"]
+
+    data = dc.synthesize("model.xml", [("coulomb_friction", "joint:slider", 0.8)])
+
+The pieces: the effect library (:data:`EFFECT_NAMES`, :func:`build_library`,
+:func:`apply_to_spec`), the MJX replay with traced effect parameters
+(:class:`Simulator`), the Gauss-Newton/optax fit with intervals (:func:`fit`), the
+localisation statistics (:func:`localise`) and the native-MuJoCo synthesiser
+(:func:`synthesize`). See ``_workflow.py`` for the method.
+"""
+
+from jaxmdrl.discrepancy._data import Measured, split, validate
+from jaxmdrl.discrepancy._data import load as load_measured
+from jaxmdrl.discrepancy._effects import (
+    EFFECT_NAMES,
+    Candidate,
+    Library,
+    apply_to_spec,
+    build_library,
+    dof_names,
+    parse_effect,
+)
+from jaxmdrl.discrepancy._fit import FitResult, fit, scale_by_gauss_newton, screen
+from jaxmdrl.discrepancy._localise import localise
+from jaxmdrl.discrepancy._report import corrected_mjcf, write_outputs
+from jaxmdrl.discrepancy._sim import SimConfig, Simulator, get_simulator
+from jaxmdrl.discrepancy._synth import excitation, synthesize
+from jaxmdrl.discrepancy._workflow import DiscrepancyConfig, DiscrepancyResult, analyse
+
+__all__ = [
+    "Measured", "validate", "load_measured", "split",
+    "EFFECT_NAMES", "Candidate", "Library", "build_library", "apply_to_spec", "dof_names",
+    "parse_effect",
+    "FitResult", "fit", "screen", "scale_by_gauss_newton",
+    "localise",
+    "corrected_mjcf", "write_outputs",
+    "SimConfig", "Simulator", "get_simulator",
+    "excitation", "synthesize",
+    "DiscrepancyConfig", "DiscrepancyResult", "analyse",
+]

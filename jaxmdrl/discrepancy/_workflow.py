@@ -293,6 +293,13 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     extras = {"sim": sim, "w": w, "eps": eps, "train": train, "held": held, "H": H,
               "he_chunks": he_chunks, "tr_chunks": tr_chunks, "theta0": theta0,
               "theta_partial": theta, "X_tr": X_tr, "X_he": X_he, "starts": starts, "ar": ar}
+    if verdict == "unexplained" and cfg0.gp:
+        say("fitting a GP to the residual")
+        from jaxmdrl.discrepancy._blackbox import gp_residual
+
+        g = gp_residual(extras, meas, theta0, seed=cfg0.seed)
+        g["fraction_closed"] = 1.0 - g["gap_after_gp"] / max(gap_before, 1e-300)
+        report["gp"] = g
     if verdict == "unexplained":
         theta_out = theta0
     else:

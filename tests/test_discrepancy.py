@@ -1,0 +1,256 @@
+"""The discrepancy workflow against data generated with NATIVE MuJoCo (not MJX) from an
+edited copy of the model, with sensor noise.
+
+Budget: every MJX case of one model shares one compiled replay program (effect
+parameters are traced inputs; same horizon, chunk and control history in every test),
+so the cost is one compile per model plus a few seconds per case. The full
+effect x model matrix runs in bench/discrepancy.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+from jaxmdrl import discrepancy as dc
+from jaxmdrl.cli import main as cli_main
+from jaxmdrl.utils import UsageError
+
+ASSETS = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets")
+CARTPOLE = os.path.join(ASSETS, "cartpole.xml")
+PENDUBOT = os.path.join(ASSETS, "pendubot.xml")
+CFG = dc.DiscrepancyConfig()          # one config for all tests: one compile per model
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return mujoco.MjModel.from_xml_path(CARTPOLE)
+
+
+def _analyse(m, path, effects, N=14, T=160, dt=0.02, seed=0, xml=None):
+    data = dc.synthesize(xml or path, effects, N=N, T=T, dt=dt, seed=seed)
+    meas = dc.validate(data, m)
+    return dc.analyse(m, meas, CFG), meas, data
+
+
+def _check_explained(rep, effects, shrink=0.8, tol=0.2):
+    assert rep["verdict"] == "explained", rep["rounds"]
+    found = {(e["name"], e["target"]): e for e in rep["effects"]}
+    for name, target, value in effects:
+        assert (name, target) in found, (effects, rep["effects"], rep["rounds"])
+        e = found[(name, target)]
+        assert abs(e["value"] - value) <= tol * abs(value), (e, value)
+        assert e["interval"][0] <= e["value"] <= e["interval"][1]
+    assert len(rep["effects"]) == len(effects), rep["effects"]
+    assert rep["gap_after"] <= (1 - shrink) * rep["gap_before"], (rep["gap_before"], rep["gap_after"])
+
+
+# ---------------------------------------------------------------- input checks (no MJX)
+
+def test_validate_refuses_mismatching_data(cartpole):
+    good = {"qpos": np.zeros((3, 5, 2)), "qvel": np.zeros((3, 5, 2)), "ctrl": np.zeros((3, 5, 1)),
+            "dt": 0.02}
+    meas = dc.validate(good, cartpole)
+    assert meas.n_sub == 2 and meas.N == 3 and meas.T == 5
+    bad = dict(good, qpos=np.zeros((3, 5, 3)))
+    with pytest.raises(UsageError, match=r"qpos has 3 columns .*nq=2"):
+        dc.validate(bad, cartpole)
+    q = np.zeros((3, 5, 2))
+    q[2, 4, 1] = np.nan
+    with pytest.raises(UsageError, match=r"qvel is nan in trajectory 2 at time index 4, column 1"):
+        dc.validate(dict(good, qvel=q), cartpole)
+    c = np.zeros((3, 5, 1))
+    c[1, 3, 0] = np.inf
+    with pytest.raises(UsageError, match=r"ctrl is inf in trajectory 1 at time index 3"):
+        dc.validate(dict(good, ctrl=c), cartpole)
+    with pytest.raises(UsageError, match=r"dt = 0.015 s is not a positive multiple of the model timestep 0.01"):
+        dc.validate(dict(good, dt=0.015), cartpole)
+    with pytest.raises(UsageError, match=r"dt = -0.02 must be a positive"):
+        dc.validate(dict(good, dt=-0.02), cartpole)
+    with pytest.raises(UsageError, match=r"ctrl has N, T = \(3, 4\) but qpos has \(3, 5\)"):
+        dc.validate(dict(good, ctrl=np.zeros((3, 4, 1))), cartpole)
+    with pytest.raises(UsageError, match=r"'qvel' is missing"):
+        dc.validate({k: v for k, v in good.items() if k != "qvel"}, cartpole)
+
+
+def test_cli_refuses_bad_file_with_one_line(tmp_path, capsys):
+    p = tmp_path / "bad.npz"
+    q = np.zeros((2, 6, 2))
+    q[1, 2, 0] = np.nan
+    np.savez(p, qpos=q, qvel=np.zeros((2, 6, 2)), ctrl=np.zeros((2, 6, 1)), dt=0.02)
+    code = cli_main(["discrepancy", "--model", CARTPOLE, "--data", str(p), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and "qpos is nan in trajectory 1 at time index 2, column 0" in err[0]
+    code = cli_main(["discrepancy", "--model", CARTPOLE, "--synthesize", "armature:joint:nope=1",
+                     "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert "armature:joint:nope" in capsys.readouterr().err
+
+
+def test_parse_effect_and_corrected_mjcf(cartpole):
+    assert dc.parse_effect("coulomb_friction:joint:slider=0.8") == ("coulomb_friction", "joint:slider", 0.8)
+    with pytest.raises(UsageError):
+        dc.parse_effect("friction:joint:slider=0.8")
+    effects = [{"name": "coulomb_friction", "target": "joint:slider", "value": 0.8, "unit": "N"},
+               {"name": "body_mass", "target": "body:pole", "value": 0.7, "unit": "kg"},
+               {"name": "actuator_gain", "target": "actuator:force", "value": 0.5, "unit": "factor"},
+               {"name": "actuator_bias", "target": "actuator:force", "value": 1.5, "unit": "ctrl units"},
+               {"name": "control_delay", "target": "actuator:force", "value": 0.03, "unit": "s"},
+               {"name": "gravity_offset", "target": "joint:hinge", "value": 0.1, "unit": "rad"},
+               {"name": "actuator_deadzone", "target": "actuator:force", "value": 2.0, "unit": "ctrl units"}]
+    m2 = mujoco.MjModel.from_xml_string(dc.corrected_mjcf(CARTPOLE, cartpole, effects))
+    assert m2.dof_frictionloss[0] == pytest.approx(0.8)
+    pole = mujoco.mj_name2id(m2, mujoco.mjtObj.mjOBJ_BODY, "pole")
+    assert m2.body_mass[pole] == pytest.approx(0.7)
+    # inertia scaled with the mass (CoM kept): 0.0104166667 * 0.7 / 0.5
+    assert m2.body_inertia[pole, 0] == pytest.approx(0.0104166667 * 1.4, rel=1e-6)
+    assert m2.body_ipos[pole, 2] == pytest.approx(-0.25)
+    # force = 0.5 * (ctrl + 1.5): gain 0.5, affine bias 0.75
+    assert m2.actuator_gainprm[0, 0] == pytest.approx(0.5)
+    assert m2.actuator_biasprm[0, 0] == pytest.approx(0.75)
+    assert m2.actuator_delay[0] == pytest.approx(0.03)
+    assert m2.qpos0[1] == pytest.approx(0.1)
+    num = mujoco.mj_name2id(m2, mujoco.mjtObj.mjOBJ_NUMERIC, "jaxmdrl:actuator_deadzone:force")
+    assert m2.numeric_data[m2.numeric_adr[num]] == pytest.approx(2.0)
+
+
+def test_gauss_newton_fit_matches_least_squares():
+    """The optax Gauss-Newton fit on a linear residual r = X theta - y (a stand-in
+    simulator) lands on NumPy's lstsq solution, and its Laplace sd is sigma sqrt((X^T X)^-1)."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(64, 2))
+    y = X @ np.array([0.7, -1.3]) + 0.05 * rng.normal(size=64)
+
+    class Lin:
+        def predict(self, theta, seg):
+            r = (X @ np.asarray(theta) - y).reshape(64, 1, 1)
+            return None, None, r
+
+        def jvp(self, theta, tangent, seg):
+            return self.predict(theta, seg)[2], (X @ np.asarray(tangent)).reshape(64, 1, 1)
+
+    cands = [dc.Candidate("viscous_damping", f"joint:j{i}", i, 0.0, -np.inf, np.inf, 1.0, 0.0, "-")
+             for i in range(2)]
+    chunk = {"mask": np.ones(64), "_traj": np.zeros(64, int)}
+    res = dc.fit(Lin(), np.zeros(2), cands, [(chunk, None)])
+    ref, rss, *_ = np.linalg.lstsq(X, y, rcond=None)
+    np.testing.assert_allclose(res.values, ref, rtol=1e-6)
+    sigma2 = rss[0] / (64 - 2)
+    sd = np.sqrt(sigma2 * np.diag(np.linalg.inv(X.T @ X)))
+    # one cluster: Laplace sd inflated x sqrt(10) (too few clusters for a sandwich)
+    np.testing.assert_allclose(res.sd, sd * np.sqrt(10.0), rtol=1e-6)
+
+
+# ---------------------------------------------------------------- MJX replay vs native MuJoCo
+
+@pytest.mark.parametrize("effect", [
+    ("viscous_damping", "joint:slider", 0.5), ("armature", "joint:hinge", 0.01),
+    ("body_mass", "body:pole", 0.7), ("actuator_gain", "actuator:force", 0.7),
+    ("actuator_bias", "actuator:force", 1.0), ("control_delay", "actuator:force", 0.04),
+    ("actuator_deadzone", "actuator:force", 2.0), ("actuator_saturation", "actuator:force", 5.0),
+    ("gravity_offset", "joint:hinge", 0.2)])
+def test_mjx_effect_edit_matches_native_edited_model(cartpole, effect):
+    """Each effect as an MJX edit with a traced parameter reproduces native MuJoCo run on
+    the MjSpec-edited model (noise-free) to float32 accuracy, while the nominal model is
+    far off."""
+    data = dc.synthesize(CARTPOLE, [effect], N=2, T=40, dt=0.02, qpos_noise=0, qvel_noise=0, seed=3)
+    meas = dc.validate(data, cartpole)
+    lib = dc.build_library(cartpole, ctrl_abs_max=np.abs(meas.ctrl).max((0, 1)))
+    sim = dc.get_simulator(cartpole, lib, dc.SimConfig(n_sub=2, H=CFG.H, L=CFG.L, S=CFG.S), 0.02)
+    from jaxmdrl.discrepancy import _data
+
+    w = np.ones(4)
+    ch = _data.segments(meas, np.arange(2), CFG.H, CFG.L, CFG.S, 64, w, np.ones(2))[0]
+    theta = lib.theta0.copy()
+    theta[lib.find(effect[0], effect[1]).index] = effect[2]
+    msk = ch["mask"] > 0
+    err = np.abs(np.asarray(sim.predict(theta, _data.device_chunk(ch))[2]))[msk].max()
+    err0 = np.abs(np.asarray(sim.predict(lib.theta0, _data.device_chunk(ch))[2]))[msk].max()
+    assert err < 2e-4 and err0 > 100 * err, (err, err0)
+
+
+# ---------------------------------------------------------------- the workflow
+
+def test_clean_data_gives_no_discrepancy(cartpole):
+    res, _, _ = _analyse(cartpole, CARTPOLE, [], seed=5)
+    rep = res.report
+    assert rep["verdict"] == "no_discrepancy", rep["rounds"]
+    assert rep["effects"] == []
+
+
+@pytest.mark.parametrize("effect", [
+    ("coulomb_friction", "joint:slider", 0.8),
+    ("actuator_deadzone", "actuator:force", 2.0),
+    ("control_delay", "actuator:force", 0.04),
+    ("gravity_offset", "joint:hinge", 0.15),
+])
+def test_cartpole_hidden_effect_is_named(cartpole, effect):
+    res, _, _ = _analyse(cartpole, CARTPOLE, [effect], seed=1)
+    _check_explained(res.report, [effect])
+
+
+def test_localisation_points_at_the_signature(cartpole):
+    """Coulomb friction on the slider: the slider's top regressor is sign(qvel), with a
+    significant velocity-sign regime (Welch t), and the mean residual opposes the motion."""
+    res, _, _ = _analyse(cartpole, CARTPOLE, [("coulomb_friction", "joint:slider", 0.8)], seed=1)
+    slider = res.localisation["dofs"]["slider"]
+    corr = slider["correlations"]
+    top = max(corr, key=lambda k: abs(corr[k]["r"]))
+    assert top == "sign(qvel)" and corr[top]["r"] < -0.5 and corr[top]["p"] < 1e-10
+    reg = slider["regimes"]["velocity_sign"]
+    assert reg["p"] < 1e-10 and reg["mean_pos"] < 0 < reg["mean_neg"]
+    # the residual mean at positive velocity is about -F / (cart + pole mass) = -0.8 N / 1 kg
+    assert -1.2 < reg["mean_pos"] < -0.5
+
+
+def test_two_hidden_effects_are_both_named(cartpole):
+    effects = [("coulomb_friction", "joint:slider", 0.8), ("actuator_gain", "actuator:force", 0.75)]
+    res, _, _ = _analyse(cartpole, CARTPOLE, effects, seed=2)
+    _check_explained(res.report, effects)
+
+
+def test_effect_outside_the_library_is_unexplained(cartpole):
+    """A spring on the slider (stiffness is not in the vocabulary): no effect is claimed,
+    the verdict is 'unexplained', and a GP on the residual closes part of the gap."""
+    xml = open(CARTPOLE).read().replace('damping="0.1" range', 'damping="0.1" stiffness="3" range')
+    res, _, _ = _analyse(cartpole, CARTPOLE, [], seed=2, xml=xml)
+    rep = res.report
+    assert rep["verdict"] == "unexplained", rep["rounds"]
+    assert rep["effects"] == []
+    assert rep["gap_after"] == rep["gap_before"]
+    assert rep["gp"]["fraction_closed"] > 0.3, rep["gp"]
+
+
+def test_pendubot_hidden_effect_is_named():
+    m = mujoco.MjModel.from_xml_path(PENDUBOT)
+    effect = ("armature", "joint:elbow", 0.01)
+    res, _, _ = _analyse(m, PENDUBOT, [effect], dt=0.01, seed=1)
+    _check_explained(res.report, [effect])
+
+
+def test_cli_end_to_end(tmp_path):
+    out = tmp_path / "out"
+    code = cli_main(["discrepancy", "--model", CARTPOLE, "--synthesize",
+                     "actuator_saturation:actuator:force=5", "--trajectories", "14", "--steps", "160",
+                     "--out", str(out), "--no-progress", "--json", str(tmp_path / "s.json")])
+    assert code == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep) >= {"verdict", "effects", "gap_before", "gap_after", "per_dof", "confounded"}
+    _check_explained(rep, [("actuator_saturation", "actuator:force", 5.0)])
+    assert set(rep["per_dof"]) == {"slider", "hinge"}
+    for v in rep["per_dof"].values():
+        assert v["after"] < v["before"]
+    m2 = mujoco.MjModel.from_xml_path(str(out / "corrected.xml"))
+    assert m2.actuator_ctrlrange[0].tolist() == pytest.approx([-rep["effects"][0]["value"],
+                                                               rep["effects"][0]["value"]])
+    assert (out / "trajectories.png").stat().st_size > 1000
+    assert (out / "residual_vs_regressor.png").stat().st_size > 1000
+    # the data the command generated reloads and matches the model
+    dc.load_measured(str(out / "synthetic.npz"), m2)
+    summ = json.loads((tmp_path / "s.json").read_text())
+    assert summ["command"] == "discrepancy" and summ["summary"]["verdict"] == "explained"
