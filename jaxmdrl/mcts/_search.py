@@ -71,6 +71,9 @@ class MCTSProblem(NamedTuple):
     - ``is_terminal(state) -> bool`` (optional): no action follows a terminal state.
     - ``rollout_action(key, state) -> action`` (optional): the default policy of rollouts;
       if omitted, ``propose_action(key, state, 0)``.
+    - ``leaf_value(state) -> float`` (optional): an estimate of the return from the state
+      where a rollout stops (after ``rollout_depth`` steps, discounted like them); omitted:
+      0, a plain Monte Carlo rollout. Never used after a terminal state.
 
     The functions may close over traced arrays (a GP, a map, a goal) when the search is
     called inside ``jax.jit``; nothing recompiles when those arrays change value.
@@ -81,6 +84,7 @@ class MCTSProblem(NamedTuple):
     reward: Callable[[PyTree], jax.Array]
     is_terminal: Optional[Callable[[PyTree], jax.Array]] = None
     rollout_action: Optional[Callable[[jax.Array, PyTree], PyTree]] = None
+    leaf_value: Optional[Callable[[PyTree], jax.Array]] = None
 
 
 @dataclass
@@ -288,11 +292,14 @@ def _simulate(key: jax.Array, tree: MCTSTree, problem: MCTSProblem,
         return nxt, done, ret, disc * config.discount, k
 
     leaf_state = _get(tree.node_state, leaf)
-    value = jnp.zeros((), dtype)
+    end_state, done, value, disc = leaf_state, tree.node_terminal[leaf], jnp.zeros((), dtype), \
+        jnp.ones((), dtype)
     if config.rollout_depth > 0:
-        _, _, value, _, _ = jax.lax.fori_loop(
-            0, config.rollout_depth, rollout_step,
-            (leaf_state, tree.node_terminal[leaf], value, jnp.ones((), dtype), key_rollout))
+        end_state, done, value, disc, _ = jax.lax.fori_loop(
+            0, config.rollout_depth, rollout_step, (end_state, done, value, disc, key_rollout))
+    if problem.leaf_value is not None:
+        value = value + jnp.where(done, 0.0, disc * jnp.asarray(problem.leaf_value(end_state),
+                                                                 dtype))
 
     # ---- backup: G_i = r_{i+1} + gamma G_{i+1}, from the leaf up ----
     def backup(j, carry):
