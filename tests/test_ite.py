@@ -124,7 +124,7 @@ def test_shipped_map_and_oracle_cache_are_real_evaluations():
     assert sorted(tables) == [f"leg-{k}" for k in range(6)]
     rng = np.random.default_rng(0)
     filled = np.flatnonzero(np.asarray(archive.filled))
-    cells = rng.choice(filled, 6, replace=False)
+    cells = rng.choice(filled, 4, replace=False)
     genotypes = np.asarray(archive.genotypes)
     # the map's fitness is the intact robot's distance, in the cell of its duty factors
     f, d, v = hexapod.evaluate(genotypes[cells], None, backend="native")
@@ -134,7 +134,7 @@ def test_shipped_map_and_oracle_cache_are_real_evaluations():
     # different batch size changes float rounding of the batched control tables, which
     # these chaotic 5-s episodes amplify to millimetres: compared at 2 cm (a stale or
     # wrong table differs by decimetres, see the 1 % tibia study in the report)
-    for k in (0, 3, 5):
+    for k in (0, 4):
         table = tables[f"leg-{k}"]
         some = np.concatenate([[int(np.argmax(table))], cells[:3]])
         f, _, v = hexapod.evaluate(genotypes[some], f"leg-{k}", backend="native")

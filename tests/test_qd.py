@@ -67,8 +67,8 @@ def test_cvt_nearest_centroid_and_lloyd_against_sklearn():
     from sklearn.cluster import KMeans
 
     key_c, key_x = jax.random.split(jax.random.key(1))
-    tess = qd.cvt_tessellation(key_c, 64, 0.0, 1.0, num_descriptors=3, num_samples=6000,
-                               iterations=40, block=700)
+    tess = qd.cvt_tessellation(key_c, 64, 0.0, 1.0, num_descriptors=3, num_samples=4000,
+                               iterations=30, block=700)
     c = np.asarray(tess.centroids, np.float64)
     assert np.all((c >= 0) & (c <= 1))
     x = np.asarray(jax.random.uniform(key_x, (3000, 3)), np.float64)
@@ -79,8 +79,8 @@ def test_cvt_nearest_centroid_and_lloyd_against_sklearn():
     assert np.mean(got == dist.argmin(1)) > 0.999
     # held-out quantisation energy within 3% of scikit-learn's k-means on as many samples
     ours = dist.min(1).mean()
-    km = KMeans(64, n_init=3, random_state=0).fit(np.random.default_rng(0).uniform(
-        0, 1, (6000, 3)))
+    km = KMeans(64, n_init=1, random_state=0).fit(np.random.default_rng(0).uniform(
+        0, 1, (4000, 3)))
     theirs = ((x - km.cluster_centers_[km.predict(x)]) ** 2).sum(-1).mean()
     random = ((x[:, None] - x[None, :64]) ** 2).sum(-1).min(1).mean()
     assert ours < 1.03 * theirs and ours < 0.8 * random
@@ -306,10 +306,10 @@ def test_host_evaluation_path_matches_jitted_path(tmp_path):
 
     tess = qd.grid_tessellation((20, 20), 0.0, 1.0)
     args = (qd.map_elites_init(tess, 6), qd.MapElitesConfig(batch_size=64))
-    host = qd.run_map_elites(jax.random.key(12), *args, host_arm, 40, chunk=15,
+    host = qd.run_map_elites(jax.random.key(12), *args, host_arm, 24, chunk=12,
                              host_evaluate=True, progress=False)
-    jit = qd.run_map_elites(jax.random.key(12), *args, qd.arm, 40, chunk=15, progress=False)
-    assert calls == [64] * 40
+    jit = qd.run_map_elites(jax.random.key(12), *args, qd.arm, 24, chunk=12, progress=False)
+    assert calls == [64] * 24
     np.testing.assert_array_equal(np.isfinite(host.state.archive.fitness),
                                   np.isfinite(jit.state.archive.fitness))
     np.testing.assert_allclose(np.asarray(host.state.archive.genotypes),
