@@ -167,7 +167,13 @@ def learn(key: jax.Array, theta0: jax.Array, step_fn: Callable, n_iter: int
     Returns the final theta (D,) and the stacked infos (``ret`` (n_iter,), ``grad``
     (n_iter, D)); ``ret[m]`` is the return of the policy at iteration m (before its update).
     """
-    def body(theta, k):
-        return step_fn(k, theta)
+    # the key is carried and split in the body (not scanned over as xs): vmap-safe under
+    # the key-reuse checker
+    def body(carry, _):
+        theta, k = carry
+        k, k_step = jax.random.split(k)
+        theta, info = step_fn(k_step, theta)
+        return (theta, k), info
 
-    return jax.lax.scan(body, theta0, jax.random.split(key, n_iter))
+    (theta, _), infos = jax.lax.scan(body, (theta0, key), None, length=n_iter)
+    return theta, infos

@@ -192,9 +192,9 @@ def pgella_run(key: jax.Array, state: PGELLAState, cfg: PGELLAConfig, order: jax
     n = alphas.shape[0]
 
     def body(carry, x):
-        st, al, he, visits = carry
-        k, t, ok = x
-        k_refine, k_obs = jax.random.split(k)
+        st, al, he, visits, k = carry
+        t, ok = x
+        k, k_refine, k_obs = jax.random.split(k, 3)
         a, g = al[t], he[t]
         if refine is not None:
             a_new, g_new = refine(k_refine, t, a)
@@ -204,11 +204,11 @@ def pgella_run(key: jax.Array, state: PGELLAState, cfg: PGELLAConfig, order: jax
         new = pgella_observe(k_obs, st, cfg, t, a, g)
         new_carry = (new, al.at[t].set(a), he.at[t].set(g),
                      visits.at[t].add(st.seen[t].astype(visits.dtype)))
-        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), new_carry, carry), None
+        kept = jax.tree.map(lambda u, v: jnp.where(ok, u, v), new_carry, carry[:4])
+        return kept + (k,), None
 
-    keys = jax.random.split(key, order.shape[0])
-    init = (state, alphas, hessians, jnp.zeros((n,), jnp.int32))
-    (state, alphas, _, visits), _ = jax.lax.scan(body, init, (keys, order, valid))
+    init = (state, alphas, hessians, jnp.zeros((n,), jnp.int32), key)
+    (state, alphas, _, visits, _), _ = jax.lax.scan(body, init, (order, valid))
     return state, alphas, visits
 
 
@@ -358,7 +358,8 @@ def make_experiment(sample_tasks: Callable, rollout: Callable, theta0: jax.Array
         #    common random numbers: robot t's two continuations share perturbations and noise
         n_more = cfg.more_iters + cfg.match_extra
         keys_more = jax.random.split(key_more, n)
-        _, curves = batch_curve(jnp.concatenate([keys_more, keys_more]),
+        keys_twin = jax.random.clone(keys_more)     # the same keys, deliberately (paired design)
+        _, curves = batch_curve(jnp.concatenate([keys_more, keys_twin]),
                                 jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks),
                                 jnp.concatenate([alpha0, theta_ella]), n_more)
         pg_long, ella_curve = curves[:n], curves[n:, :cfg.more_iters]
