@@ -89,7 +89,8 @@ def run(args) -> int:
                                            args.seeds, config, backend, tables)
     t2 = time.perf_counter()
     print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
-          f"{'baseline':>8}  acceptance (>= 0.9 oracle, <= 15 trials, beats baseline)")
+          f"{'baseline':>8} {'random15':>8} {'pctile':>6}  issue 4 (>= 0.9 oracle, <= 15 "
+          "trials, beats baseline)")
     ok_all = True
     for s in summaries:
         ok = (s["ratio_to_oracle_median"] is not None and s["ratio_to_oracle_median"] >= 0.9
@@ -97,8 +98,12 @@ def run(args) -> int:
         ok_all &= ok
         print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {s['speed_found_median']:>9.4f} "
               f"{s['oracle_speed']:>7.4f} {s['ratio_to_oracle_median']:>6.3f} "
-              f"{s['baseline_speed']:>8.4f}  {'ok' if ok else 'NOT MET'}")
-    print(f"oracle {t1 - t0:.1f} s, adaptation of {len(replicates)} replicates {t2 - t1:.1f} s")
+              f"{s['baseline_speed']:>8.4f} {s['random_search_15_speed_median']:>8.4f} "
+              f"{s['percentile_in_map_median']:>6.3f}  {'ok' if ok else 'NOT MET'}")
+    print(f"speeds in m/s; oracle = best gait of the map on the damaged robot; baseline = the "
+          f"intact robot's best gait on it; random15 = best of 15 random map gaits (median); "
+          f"pctile = share of the map's gaits slower than IT&E's on the damaged robot\n"
+          f"oracle {t1 - t0:.1f} s, adaptation of {len(replicates)} replicates {t2 - t1:.1f} s")
     if args.json:
         out = {"command": NAME, "device": device_description(), "seed": args.seed,
                "config": {"map": path, "damages": damages, "seeds": args.seeds,

@@ -240,9 +240,22 @@ def summarize(damage: str, trace: dict, table: np.ndarray, archive: MapElitesArc
                "ratio_to_oracle_median": float(np.median(found / oracle)) if oracle > 0 else None,
                "baseline_speed": baseline / T,
                "beats_baseline": bool(np.median(found) > baseline),
+               "percentile_in_map_median": float(np.mean(table[np.isfinite(table)]
+                                                         < np.median(found))),
+               "random_search_15_speed_median": _random_search(table, 15) / T,
                "seeds": len(trials), "map_filled_cells": int(np.isfinite(table).sum()),
                "intact_best_speed": float(np.asarray(archive.fitness)[best_intact]) / T}
     return summary, reps
+
+
+def _random_search(table: np.ndarray, trials: int, draws: int = 1000) -> float:
+    """Median over ``draws`` of the best of ``trials`` map gaits drawn at random
+    (without replacement) and tried on the damaged robot: the no-model baseline."""
+    vals = table[np.isfinite(table)]
+    rng = np.random.default_rng(0)
+    k = min(trials, len(vals))
+    return float(np.median([vals[rng.choice(len(vals), k, replace=False)].max()
+                            for _ in range(draws)]))
 
 
 def run_ite(key: jax.Array, archive: MapElitesArchive, damages: Sequence[str], seeds: int,
