@@ -57,7 +57,7 @@ def ribs_run(batch: int, evals: int, seed: int = 0, repeats: int = 3):
     from ribs.emitters import IsoLineEmitter
     from ribs.schedulers import Scheduler
 
-    rates, cov = [], None
+    rates, cpu_rates, cov = [], [], None
     iters = max(1, evals // batch)
     for r in range(repeats):
         rng = np.random.default_rng(seed + r)
@@ -66,14 +66,16 @@ def ribs_run(batch: int, evals: int, seed: int = 0, repeats: int = 3):
                                  initial_solutions=rng.uniform(0, 1, (batch, D)),
                                  bounds=[(0.0, 1.0)] * D, batch_size=batch, seed=seed + r)
         scheduler = Scheduler(archive, [emitter])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(iters):
             sols = scheduler.ask()
             obj, meas = arm_numpy(sols)
             scheduler.tell(obj, meas)
         rates.append(iters * batch / (time.perf_counter() - t0))
+        cpu_rates.append(iters * batch / max(time.process_time() - c0, 1e-9))
         cov = float(archive.stats.coverage)
-    return {"evals_per_s": float(np.median(rates)), "coverage": cov, "evals": iters * batch}
+    return {"evals_per_s": float(np.median(rates)), "coverage": cov, "evals": iters * batch,
+            "evals_per_cpu_s": float(np.median(cpu_rates))}
 
 
 def qdax_run(batch: int, evals: int, seed: int = 0):
@@ -200,6 +202,8 @@ def main() -> None:
     rec.row(case, "evals_per_s", "higher", o["evals_per_s"], compile_s=o["compile_s"],
             peer="ribs", peer_value=r["evals_per_s"], evals=o["evals"], peer_evals=r["evals"],
             ours_evals_per_cpu_s=o["evals_per_cpu_s"],
+            peer_evals_per_cpu_s=r["evals_per_cpu_s"],
+            ratio_cpu=o["evals_per_cpu_s"] / r["evals_per_cpu_s"],
             note="evals_per_cpu_s: evaluations per second of process CPU time (a shared "
                  "machine's load inflates wall time)")
     if "error" in q:
