@@ -269,10 +269,10 @@ def sample_goals(key: jax.Array, world: World, start_xy: jax.Array, num_goals: i
                  distance: tuple = (1.0, 2.0), candidates: int = 256) -> jax.Array:
     """K goals [K, 2], each in free space (clearance >= 2 robot radii) and at a distance
     in ``distance`` [m] from the previous one (the first from ``start_xy``)."""
-    keys = jax.random.split(key, num_goals)
+    cands = jax.random.uniform(key, (num_goals, candidates, 2), minval=world.low,
+                               maxval=world.high)
 
-    def one(prev, k):
-        c = jax.random.uniform(k, (candidates, 2), minval=world.low, maxval=world.high)
+    def one(prev, c):
         r = jnp.linalg.norm(c - prev, axis=-1)
         ok_free = is_free(world, c) & (box_clearance(world.boxes, c) > 2 * world.robot_radius) \
             & jnp.all((c >= world.low + 2 * world.robot_radius)
@@ -281,7 +281,7 @@ def sample_goals(key: jax.Array, world: World, start_xy: jax.Array, num_goals: i
         idx = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(ok_free))
         return c[idx], c[idx]
 
-    return jax.lax.scan(one, start_xy, keys)[1]
+    return jax.lax.scan(one, start_xy, cands)[1]
 
 
 # ----------------------------------------------------------------------------- poses
@@ -486,11 +486,14 @@ class RTEState:
 
 
 def init(key: jax.Array, world: World, repertoire: Repertoire, config: RTEConfig,
-         method: jax.Array, start_pose: jax.Array | None = None) -> RTEState:
-    """A fresh replicate: goals drawn from ``key``, an empty GP, the robot at
-    ``start_pose`` (default the origin, heading +x)."""
+         method: jax.Array, start_pose: jax.Array | None = None,
+         goals: jax.Array | None = None) -> RTEState:
+    """A fresh replicate: ``goals`` [K, 2] (default: drawn from ``key`` by
+    :func:`sample_goals`; pass them to give several methods the same goals), an empty GP,
+    the robot at ``start_pose`` (default the origin, heading +x)."""
     pose = jnp.zeros(3) if start_pose is None else jnp.asarray(start_pose, jnp.float32)
-    goals = sample_goals(key, world, pose[:2], config.num_goals, config.goal_distance)
+    if goals is None:
+        goals = sample_goals(key, world, pose[:2], config.num_goals, config.goal_distance)
     fields = jax.vmap(lambda g: distance_field(world, g))(goals)
     T = config.max_steps
     return RTEState(
@@ -554,10 +557,12 @@ def run_chunk(keys: jax.Array, state: RTEState, world: World, repertoire: Repert
 
 
 def run(key: jax.Array, world: World, repertoire: Repertoire, execute: Executor,
-        config: RTEConfig, method: int | jax.Array = RTE) -> RTEState:
-    """A whole replicate (all goals) as one ``lax.while_loop``; jit and vmap over keys."""
+        config: RTEConfig, method: int | jax.Array = RTE,
+        goals: jax.Array | None = None) -> RTEState:
+    """A whole replicate (all goals) as one ``lax.while_loop``; jit and vmap over keys.
+    ``goals`` [K, 2] as in :func:`init`."""
     key_init, key_run = jax.random.split(key)
-    state = init(key_init, world, repertoire, config, method)
+    state = init(key_init, world, repertoire, config, method, goals=goals)
 
     def cond(s):
         return ~s.done & (s.t < config.max_steps)
