@@ -10,7 +10,6 @@ from jaxmdrl.envs import unicycle as U
 from jaxmdrl.envs import wheeled as W
 
 
-@pytest.mark.x64
 def test_polar_state_and_features_match_float64_formulas():
     rng = np.random.default_rng(0)
     pose = rng.uniform([-2, -2, -np.pi], [2, 2, np.pi], size=(50, 3))

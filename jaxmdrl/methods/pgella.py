@@ -21,9 +21,26 @@ eigendecomposition of the symmetric A that drops eigen-directions below float pr
 (b lies in the range of A in exact arithmetic, so this is the lambda -> 0 limit of the same
 formula, and equals it to O(lambda) in float64).
 
-``pgella_experiment`` is the seed's experiment end to end (20 robots, 20 FD iterations to get
-alpha, PG-ELLA over a random schedule with repetition, 80 more FD iterations from the PG and
-from the PG-ELLA policy) plus a warm start of robots never seen before from the basis.
+``make_experiment`` builds the seed's experiment end to end (20 robots, 20 FD iterations to
+get alpha, PG-ELLA over a random schedule with repetition, 80 more FD iterations from the PG
+and from the PG-ELLA policy) plus a warm start of robots never seen before from the basis,
+as one pure function of a key (vmap it over trials, jit the whole).
+
+Choices where the seed is silent or cannot be followed literally (measured in the report
+of issue 7):
+
+- Revisits. Algorithm 1 samples trajectories from alpha^(t) when a task is drawn again and
+  recomputes alpha^(t) and Gamma^(t) from them: one base-learner (FD) pass. With
+  ``revisit_pass=True`` (default) that is what happens, so PG-ELLA's policies have had, on
+  average, ~2.6 more FD passes than the 20-iteration PG policies they are compared with
+  (coupon collector over 20 tasks). ``pg_matched_curve`` is PG given the same passes; the
+  seed's settings k = 8 = D (the basis spans the whole policy space) leave the basis itself
+  nothing to pool, and the transfer measured against the budget-matched PG is nil.
+- The learning rate. The seed's delta = 1e-6 moves theta by ~1e-5 in 100 iterations for
+  returns in metres (flat curves); the FD step is 0.03 with perturbations of std 0.05, and
+  sigma = 0.001 is the Gaussian policy (action) noise of every rollout.
+- The continuations from the PG and the PG-ELLA policy of a robot share their random numbers
+  (perturbations and action noise): a paired design that removes the FD noise common to both.
 """
 
 from __future__ import annotations
@@ -250,7 +267,7 @@ class ExperimentConfig:
     n_robots: int = static_field(default=20)
     pg_iters: int = static_field(default=20)
     more_iters: int = static_field(default=80)
-    fd: _pg.FDConfig = _pg.FDConfig()
+    fd: _pg.FDConfig = _pg.FDConfig(n_rollouts=15, perturbation=0.05, step_size=0.03)
     action_noise: float = 1e-3
     ella: PGELLAConfig = PGELLAConfig(dim=8, k=8, capacity=20)
     hessian: str = static_field(default="identity")
