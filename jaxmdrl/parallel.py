@@ -57,6 +57,30 @@ def num_shards(mesh: Mesh | None) -> int:
     return 1 if mesh is None else mesh.devices.size
 
 
+def shard_batch(fn: Callable, mesh: Mesh | None) -> Callable:
+    """``fn`` with its leading (batch) axis split over ``mesh``; for use inside ``jit``.
+
+    Each device runs ``fn`` on its ``B / n`` slice (``jax.shard_map``), so nothing but the
+    outputs crosses devices. B must be a multiple of the number of devices (use
+    :func:`batch_map` for any B). With ``mesh=None`` this is ``fn`` itself.
+    """
+    if mesh is None:
+        return fn
+    n = num_shards(mesh)
+    spec = PartitionSpec(BATCH_AXIS)
+    mapped = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+    def run(*args):
+        sizes = {leaf.shape[0] for leaf in jax.tree.leaves(args)}
+        check(len(sizes) == 1, f"all inputs must share one batch size, got sizes {sorted(sizes)}")
+        b = next(iter(sizes))
+        check(b % n == 0, f"batch size {b} is not a multiple of the {n} devices: pick a "
+                          f"batch size divisible by {n} (or devices='one')")
+        return mapped(*args)
+
+    return run
+
+
 def batch_map(fn: Callable, devices: str | int | list | Mesh | None = "auto") -> Callable:
     """Wrap a batch-first ``fn`` so its leading axis is split over devices.
 
@@ -70,8 +94,7 @@ def batch_map(fn: Callable, devices: str | int | list | Mesh | None = "auto") ->
     if mesh is None:
         return jax.jit(fn)
     n = num_shards(mesh)
-    spec = PartitionSpec(BATCH_AXIS)
-    mapped = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    mapped = shard_batch(fn, mesh)
 
     @jax.jit
     def run(*args):

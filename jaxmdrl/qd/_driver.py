@@ -22,6 +22,7 @@ import numpy as np
 from jaxmdrl.qd._archive import CVTTessellation, GridTessellation, MapElitesArchive
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     tell)
+from jaxmdrl.parallel import batch_mesh, shard_batch
 from jaxmdrl.utils import UsageError, check, dataclass, load_npz, save_npz_atomic
 
 METRICS = ("coverage", "qd_score", "max_fitness", "inserted")
@@ -130,7 +131,7 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
                    checkpoint: str | None = None, resume: bool = False,
                    host_evaluate: bool = False, progress: bool = True,
                    on_chunk: Callable | None = None, meta: dict | None = None,
-                   desc: str = "map-elites") -> MapElitesResult:
+                   desc: str = "map-elites", devices="auto") -> MapElitesResult:
     """Run ``iterations`` MAP-Elites iterations of ``config.batch_size`` evaluations.
 
     key: a PRNG key (consumed). state: from :func:`map_elites_init` (the template of a
@@ -142,6 +143,10 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     run continues from it (chunk, iterations, config and tessellation must match).
     SIGTERM / SIGINT stop the run after the current chunk (checkpoint written);
     ``on_chunk(done, metrics_of_chunk)`` is called after each chunk.
+    devices: where a jittable ``evaluate`` runs: ``"auto"`` (all visible devices; the
+    batch is split over them with :func:`jaxmdrl.parallel.shard_batch` and the archive
+    stays whole, inserted once per iteration), ``"one"``, an int or a device list. The
+    archive is the same as on one device for the same seed.
     """
     config = config.validate()
     check(iterations >= 1 and chunk >= 1, "iterations and chunk must be >= 1")
@@ -197,6 +202,7 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
                 ms.append(m)
             return state, jax.tree.map(lambda *x: jnp.stack(x), *ms)
     else:
+        evaluate = shard_batch(evaluate, batch_mesh(devices))
         compiled = {}
 
         def chunk_fn(key, state, n):
