@@ -76,20 +76,28 @@ def plot_trajectories(res, meas, theta_corr, path: str, traj: int | None = None)
     cols = [(j, int(m.jnt_qposadr[j])) for j in range(m.njnt)
             if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))]
     cols = cols[:6] if cols else [(0, 0)]
-    fig, axes = plt.subplots(len(cols), 1, figsize=(8, 2.2 * len(cols)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(len(cols), 2, figsize=(12, 2.2 * len(cols)), sharex=True, squeeze=False)
     msk = ch["mask"] > 0
     H = qp0.shape[1]
-    for ax, (j, qa) in zip(axes[:, 0], cols):
+    for row, (j, qa) in enumerate(cols):
+        ax, ax_e = axes[row, 0], axes[row, 1]
         ax.plot(t, meas.qpos[n, :, qa], "k.", ms=2, label="measured")
         for s in np.nonzero(msk)[0]:
             ts = (ch["_t"][s] + np.arange(1, H + 1)) * meas.dt
+            tgt = ch["qpos_tgt"][s, :, qa]
             ax.plot(ts, qp0[s, :, qa], "r-", lw=1, label="simulated" if s == 0 else None)
             ax.plot(ts, qp1[s, :, qa], "g-", lw=1, label="corrected" if s == 0 else None)
+            ax_e.plot(ts, qp0[s, :, qa] - tgt, "r-", lw=1, label="simulated" if s == 0 else None)
+            ax_e.plot(ts, qp1[s, :, qa] - tgt, "g-", lw=1, label="corrected" if s == 0 else None)
+        ax_e.axhline(0, color="k", lw=0.5)
         dof = int(m.jnt_dofadr[j])
         ax.set_ylabel(names[dof])
+        ax_e.set_ylabel(f"error {names[dof]}")
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[0, 0].set_title(f"held-out trajectory {n}: {H}-step replays from measured states")
+    axes[0, 1].set_title("replay error (simulated - measured)")
     axes[-1, 0].set_xlabel("time [s]")
+    axes[-1, 1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -38,6 +38,9 @@ import numpy as np
 from jaxmdrl.discrepancy._effects import Library
 
 
+_FRICTION = "stick"
+
+
 def _mjx():
     import os
     import sys
@@ -170,6 +173,11 @@ class Simulator:
         mass0 = np.asarray(mp.body_mass)
         gain0 = np.asarray(mp.actuator_gainprm[:, 0])
         diff = qpos_tangent_diff(m)
+        d0 = mujoco.MjData(mp)
+        mujoco.mj_forward(mp, d0)
+        dense = np.zeros((nv, nv))
+        mujoco.mj_fullM(mp, d0, dense)
+        mdiag = jnp.asarray(np.maximum(np.diag(dense), 1e-9))
         n_sub, H, L = cfg.n_sub, cfg.H, cfg.L
         dtf = self.dt
         has_sat = I["actuator_saturation"][0].size > 0
@@ -240,7 +248,15 @@ class Simulator:
                 u = jnp.sign(u) * jnp.maximum(jnp.abs(u) - dz, 0.0)
                 if has_sat:
                     u = jnp.clip(u, -sat, sat)
-                frc = -fric * jnp.tanh(d.qvel / eps)
+                if _FRICTION == "tanh":
+                    frc = -fric * jnp.tanh(d.qvel / eps)
+                else:
+                    # time-stepping dry friction (stick-slip): the force that would stop
+                    # the dof within the step, clipped to +-F; the friction-free
+                    # acceleration is the last step's minus its friction
+                    a0 = d.qacc - d.qfrc_applied / mdiag
+                    vfree = d.qvel + h * a0
+                    frc = -jnp.clip(mdiag * vfree / h, -fric, fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
                 return mjx.step(mm, d), None
 

@@ -35,11 +35,12 @@ from jaxmdrl.utils import check
 @dataclasses.dataclass(frozen=True)
 class DiscrepancyConfig:
     """Static settings. ``H``: replay horizon (samples); ``L``: control history (samples,
-    bounds the delay); ``S``: segments per compiled chunk."""
+    bounds the delay); ``S``: segments per compiled chunk (None: 128 for models with up to
+    8 dofs, 32 above)."""
 
     H: int = 10
     L: int = 5
-    S: int = 128
+    S: int | None = None
     max_train_segments: int = 512
     max_held_segments: int = 256
     held_fraction: float = 0.3
@@ -136,7 +137,8 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     check(H >= 1, f"trajectories have T = {meas.T} samples; need at least 3")
     ctrl_max = np.abs(meas.ctrl).max(axis=(0, 1)) if m.nu else np.zeros(0)
     lib = _effects.build_library(m, ctrl_abs_max=ctrl_max)
-    simcfg = _sim.SimConfig(n_sub=meas.n_sub, H=H, L=cfg0.L, S=cfg0.S)
+    S = cfg0.S or (128 if m.nv <= 8 else 32)
+    simcfg = _sim.SimConfig(n_sub=meas.n_sub, H=H, L=cfg0.L, S=S)
     say("compiling the MJX replay (once per model)")
     sim = _sim.get_simulator(m, lib, simcfg, meas.dt)
     # delays are bounded by the control history in the window
@@ -149,7 +151,7 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     train, held = _data.split(meas.N, cfg0.held_fraction, cfg0.seed)
     w, eps = _data.channel_scales(meas, H)
     mk = lambda tr, mx: [(c, _data.device_chunk(c)) for c in  # noqa: E731
-                         _data.segments(meas, tr, H, cfg0.L, cfg0.S, mx, w, eps)]
+                         _data.segments(meas, tr, H, cfg0.L, S, mx, w, eps)]
     tr_chunks = mk(train, cfg0.max_train_segments)
     he_chunks = mk(held, cfg0.max_held_segments)
     theta0 = lib.theta0.copy()

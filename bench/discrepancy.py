@@ -1,0 +1,181 @@
+"""The discrepancy workflow: the full effect x model acceptance matrix, and its timing.
+
+Each case hides effects in a model, generates 20 trajectories x 200 samples with NATIVE
+MuJoCo from the edited model (sensor noise: 1e-3 on qpos, 1e-2 on qvel), runs the
+whole workflow (``jaxmdrl.discrepancy.analyse``) on the unedited model, and checks the
+acceptance: verdict "explained", every hidden effect named with the right target, each
+value within 20%, held-out multi-step gap shrunk by >= 80%; clean data ->
+"no_discrepancy"; an effect outside the library -> "unexplained" with nothing claimed.
+
+Rows: per case ``pass`` (1/0, higher is better) with the details as extra keys, and
+``wall_s``/``cpu_s`` of the workflow; the first case of each model carries the compile
+time (``compile_s`` = first run - a repeat of the same case). There is no peer that
+names effects (MuJoCo's ``mujoco.sysid`` only fits declared parameters), so
+``peer`` is null.
+
+    python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot,hexapod]
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from _common import Recorder, parser
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxmdrl import discrepancy as dc  # noqa: E402
+
+ASSETS = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets")
+
+CASES = {
+    "cartpole": {"dt": 0.02, "cases": [
+        [],
+        [("viscous_damping", "joint:slider", 0.6)],
+        [("viscous_damping", "joint:hinge", 0.02)],
+        [("coulomb_friction", "joint:slider", 1.0)],
+        [("coulomb_friction", "joint:hinge", 0.12)],
+        [("armature", "joint:slider", 0.3)],
+        [("armature", "joint:hinge", 0.01)],
+        [("body_mass", "body:pole", 0.7)],
+        [("body_mass", "body:cart", 0.8)],       # exactly confounded with armature:slider
+        [("actuator_gain", "actuator:force", 0.7)],
+        [("actuator_bias", "actuator:force", 1.0)],
+        [("control_delay", "actuator:force", 0.04)],
+        [("actuator_deadzone", "actuator:force", 2.0)],
+        [("actuator_saturation", "actuator:force", 5.0)],
+        [("gravity_offset", "joint:hinge", 0.15)],
+        [("coulomb_friction", "joint:slider", 0.8), ("actuator_gain", "actuator:force", 0.75)],
+        [("body_mass", "body:pole", 0.7), ("control_delay", "actuator:force", 0.03)],
+        "unexplained:slider-spring",
+    ]},
+    "pendubot": {"dt": 0.01, "cases": [
+        [],
+        [("viscous_damping", "joint:shoulder", 0.3)],
+        [("viscous_damping", "joint:elbow", 0.3)],
+        [("coulomb_friction", "joint:shoulder", 0.3)],
+        [("coulomb_friction", "joint:elbow", 0.1)],
+        [("armature", "joint:shoulder", 0.02)],
+        [("armature", "joint:elbow", 0.01)],
+        [("body_mass", "body:link1", 0.7)],
+        [("body_mass", "body:link2", 0.65)],
+        [("actuator_gain", "actuator:torque", 0.7)],
+        [("actuator_bias", "actuator:torque", 0.3)],
+        [("control_delay", "actuator:torque", 0.02)],
+        [("actuator_deadzone", "actuator:torque", 0.7)],
+        [("actuator_saturation", "actuator:torque", 2.0)],
+        [("gravity_offset", "joint:shoulder", 0.25)],
+        [("gravity_offset", "joint:elbow", 0.1)],
+        [("armature", "joint:elbow", 0.01), ("actuator_gain", "actuator:torque", 0.75)],
+    ]},
+    "hexapod": {"dt": 0.03, "cases": [
+        [],
+        [("body_mass", "body:torso", 1.6)],
+        [("actuator_gain", "actuator:knee0", 0.5)],
+        [("viscous_damping", "joint:knee0", 0.3)],
+    ]},
+}
+QUICK = {"cartpole": [0, 3, 7, 12, 15], "pendubot": [6], "hexapod": [1]}
+
+
+def judge(rep, effects) -> tuple[bool, str]:
+    if effects == []:
+        return rep["verdict"] == "no_discrepancy", rep["verdict"]
+    if isinstance(effects, str):
+        ok = rep["verdict"] == "unexplained" and rep["effects"] == []
+        return ok, f"{rep['verdict']}, gp closes {rep.get('gp', {}).get('fraction_closed', 0):.0%}"
+    found = {(e["name"], e["target"]): e["value"] for e in rep["effects"]}
+    ok = rep["verdict"] == "explained" and len(found) == len(effects)
+    notes = []
+    for name, target, value in effects:
+        v = found.get((name, target))
+        if v is None:
+            ok = False
+            notes.append(f"{name}:{target} missed")
+        else:
+            err = abs(v - value) / abs(value)
+            ok &= err <= 0.2
+            notes.append(f"{name}:{target}={v:.4g} ({err:.1%})")
+    shrink = 1 - rep["gap_after"] / rep["gap_before"]
+    ok &= shrink >= 0.8
+    notes.append(f"shrink {shrink:.0%}")
+    if rep["confounded"]:
+        notes.append("confounded " + "; ".join("~".join(c["effects"]) for c in rep["confounded"]))
+    if not ok:
+        notes.append("found " + ", ".join(f"{k[0]}:{k[1]}={v:.4g}" for k, v in found.items()))
+    return bool(ok), ", ".join(notes)
+
+
+def synth(name, effects, dt, N, T, seed):
+    path = os.path.join(ASSETS, f"{name}.xml")
+    kw = {}
+    if name == "hexapod":
+        kw = dict(settle_s=0.5, amplitude=0.5)
+        m0 = mujoco.MjModel.from_xml_path(path)
+        kw["qpos_init"] = np.repeat(m0.qpos0[None], N, 0)
+        kw["qvel_init"] = np.zeros((N, m0.nv))
+    if isinstance(effects, str):
+        xml = open(path).read().replace('damping="0.1" range', 'damping="0.1" stiffness="3" range')
+        return dc.synthesize(xml, [], N=N, T=T, dt=dt, seed=seed, **kw)
+    return dc.synthesize(path, effects, N=N, T=T, dt=dt, seed=seed, **kw)
+
+
+def main():
+    p = parser(__doc__.split("\n")[0])
+    p.add_argument("--models", default="cartpole,pendubot,hexapod")
+    p.add_argument("--trajectories", type=int, default=20)
+    p.add_argument("--steps", type=int, default=200)
+    args = p.parse_args()
+    rec = Recorder("discrepancy", args.quick, peers=("mujoco", "mujoco-mjx"))
+    matrix = []
+    for name in args.models.split(","):
+        path = os.path.join(ASSETS, f"{name}.xml")
+        if not os.path.exists(path):
+            print(f"[discrepancy] {path} missing; skipping {name}")
+            continue
+        m = mujoco.MjModel.from_xml_path(path)
+        spec = CASES[name]
+        idx = QUICK[name] if args.quick else range(len(spec["cases"]))
+        first = True
+        for i in idx:
+            effects = spec["cases"][i]
+            data = synth(name, effects, spec["dt"], args.trajectories, args.steps, seed=1 + i)
+            meas = dc.validate(data, m)
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = dc.analyse(m, meas)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            compile_s = None
+            if first:  # repeat the first case: the difference is the compile time
+                t1 = time.perf_counter()
+                res = dc.analyse(m, meas)
+                rerun = time.perf_counter() - t1
+                compile_s, wall = max(wall - rerun, 0.0), rerun
+                first = False
+            ok, note = judge(res.report, effects)
+            label = "clean" if effects == [] else effects if isinstance(effects, str) else \
+                "+".join(f"{e[0]}:{e[1]}={e[2]:g}" for e in effects)
+            case = f"{name}/{label}"
+            rec.row(case, "pass", "higher", float(ok), compile_s=compile_s, note=note,
+                    verdict=res.report["verdict"], gap_before=res.report["gap_before"],
+                    gap_after=res.report["gap_after"], wall_s=wall, cpu_s=cpu)
+            matrix.append((case, ok, note, wall))
+            print(f"    {'PASS' if ok else 'FAIL'} {case}: {note} ({wall:.1f} s)", flush=True)
+        if name == "cartpole":
+            # the timing acceptance: 20 trajectories x 200 steps, whole workflow
+            data = synth(name, [("coulomb_friction", "joint:slider", 0.8)], spec["dt"], 20, 200, seed=99)
+            meas = dc.validate(data, m)
+            t0, c0 = time.perf_counter(), time.process_time()
+            dc.analyse(m, meas)
+            rec.row("cartpole/workflow-20x200 (compiled)", "wall_s", "lower",
+                    time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+    n_ok = sum(ok for _, ok, _, _ in matrix)
+    print(f"\npass matrix: {n_ok}/{len(matrix)}")
+    for case, ok, note, wall in matrix:
+        print(f"  {'PASS' if ok else 'FAIL'}  {case:<70} {note}")
+    rec.finish(args.json)
+
+
+if __name__ == "__main__":
+    main()
