@@ -216,15 +216,17 @@ class EpisodicTask:
         s0 = self.reset(key_reset)
         o0 = self.observe(key_obs0, s0)
 
-        def body(carry, k):
-            s, o = carry
-            key_pol, key_obs = jax.random.split(k)
+        # the key travels in the carry (scanning over split keys trips the key-reuse
+        # checker under vmap)
+        def body(carry, _):
+            s, o, k = carry
+            k, key_pol, key_obs = jax.random.split(k, 3)
             u = self.clip_action(policy(key_pol, params, o))
             s1 = self.step(s, u)
             o1 = self.observe(key_obs, s1)
-            return (s1, o1), (s1, o1, u, self.reward(s1))
+            return (s1, o1, k), (s1, o1, u, self.reward(s1))
 
-        _, (ss, oo, uu, rr) = jax.lax.scan(body, (s0, o0), jax.random.split(key_steps, self.horizon))
+        _, (ss, oo, uu, rr) = jax.lax.scan(body, (s0, o0, key_steps), None, length=self.horizon)
         return Episode(obs=jnp.concatenate([o0[None], oo]),
                        states=jnp.concatenate([s0[None], ss]), actions=uu, rewards=rr)
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmdrl.envs._episodic import EpisodicTask
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass
 
 GRAVITY = 9.82
 POLE_LENGTH = 0.5
@@ -37,13 +37,9 @@ REWARD_WIDTH = 0.25
 
 @dataclass
 class CartPole(EpisodicTask):
-    """Cart-pole swing-up task (static config; see the module docstring)."""
-
-    control_dt: float = static_field(default=0.1)
-    horizon_s: float = static_field(default=4.0)
-    obs_noise: float = static_field(default=0.01)
-    init_std: float = static_field(default=0.001)
-    backend: str = static_field(default="mjx")
+    """Cart-pole swing-up task (static config; see the module docstring). The defaults of
+    :class:`EpisodicTask` are the cart-pole's: control period 0.1 s, T = 4 s, observation
+    noise 0.01, initial sigma 0.001, MJX backend."""
 
     ASSET = "cartpole"
     NQ = 2

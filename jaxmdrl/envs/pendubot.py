@@ -44,9 +44,6 @@ class Pendubot(EpisodicTask):
 
     control_dt: float = static_field(default=0.05)
     horizon_s: float = static_field(default=2.5)
-    obs_noise: float = static_field(default=0.01)
-    init_std: float = static_field(default=0.001)
-    backend: str = static_field(default="mjx")
 
     ASSET = "pendubot"
     NQ = 2

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxmdrl.utils import dataclass, static_field
 
@@ -164,7 +165,7 @@ def make_policy(kind: str, input_dim: int, action_dim: int = 1, max_u=(1.0,),
         from jaxmdrl.utils import UsageError
 
         raise UsageError(f"unknown policy {kind!r}; choose one of {sorted(classes)}")
-    max_u = tuple(float(v) for v in jnp.atleast_1d(jnp.asarray(max_u)).tolist())
+    max_u = tuple(float(v) for v in np.atleast_1d(np.asarray(max_u, np.float64)).tolist())
     if input_limits is not None:
         input_limits = tuple(float(v) for v in input_limits)
     return classes[kind](input_dim=input_dim, action_dim=action_dim, max_u=max_u,

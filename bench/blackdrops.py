@@ -1,0 +1,121 @@
+"""Black-DROPS on the MJX cart-pole: wall time per episode (model learning and policy
+optimisation apart, compile apart), interaction time to solve, and brax PPO on the same
+MJX cart-pole as the baseline users would otherwise pick (simulated interaction seconds
+PPO needs to reach the reward Black-DROPS reaches, within a bounded PPO budget).
+
+The reference (resibots/blackdrops README) states that "at least 8-12 cores are needed
+to get reasonable computation times"; it publishes no per-episode seconds, so that row
+carries no peer value.
+
+    python bench/blackdrops.py --quick --json out.json     # 2 replicates, 3 episodes
+    python bench/blackdrops.py --json out.json             # 10 replicates (GPU: more)
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from _common import Recorder, parser
+
+import jax
+
+
+def run_blackdrops(replicates: int, episodes: int, max_evals: int, seed: int = 0):
+    from jaxmdrl.methods import blackdrops as bd
+
+    task = bd.make_system("cartpole", "mjx")
+    cfg = bd.system_config(task, episodes=episodes, max_evals=max_evals).validate()
+    t0 = time.perf_counter()
+    driver = bd.ReplicatedRun(cfg, jax.random.key(seed), replicates)
+    recs, timings = [driver.first], []
+    for out in driver.episodes():
+        recs.append(out["record"])
+        timings.append({k: out[k] for k in ("fit_s", "opt_s", "run_s")})
+        print(f"  episode {len(recs) - 1}: reward median {np.median(np.asarray(out['record'].reward)):.2f}"
+              f" fit {out['fit_s']:.2f} s opt {out['opt_s']:.2f} s", flush=True)
+    total = time.perf_counter() - t0
+    records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+    out = bd.summarise(cfg, records, timings)
+    return cfg, out["summary"], driver, total, records
+
+
+def run_ppo(target: float, num_timesteps: int, num_envs: int, seed: int = 0):
+    """brax PPO on the same MJX cart-pole; returns (interaction_s to reach ``target`` or
+    None, best eval reward, wall s, curve)."""
+    from brax.training.agents.ppo import train as ppo
+
+    from jaxmdrl.envs.cartpole import CartPole
+
+    task = CartPole()
+    env = task.as_brax_env()
+    curve = []
+
+    def progress(steps, metrics):
+        curve.append((int(steps), float(metrics.get("eval/episode_reward", np.nan))))
+
+    t0 = time.perf_counter()
+    ppo.train(environment=env, num_timesteps=num_timesteps, episode_length=task.horizon,
+              num_envs=num_envs, batch_size=num_envs, num_minibatches=4, unroll_length=10,
+              num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+              entropy_cost=1e-3, normalize_observations=True, num_evals=12,
+              num_eval_envs=32, seed=seed, progress_fn=progress)
+    wall = time.perf_counter() - t0
+    reach = [s for s, r in curve if r >= target]
+    t_reach = reach[0] * task.control_dt if reach else None
+    best = max((r for _, r in curve if np.isfinite(r)), default=float("nan"))
+    return t_reach, best, wall, curve
+
+
+def main():
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--replicates", type=int, default=None)
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--max-evals", type=int, default=None)
+    p.add_argument("--ppo-steps", type=int, default=None, help="PPO budget in env steps")
+    p.add_argument("--no-ppo", action="store_true")
+    args = p.parse_args()
+    gpu = jax.devices()[0].platform == "gpu"
+    R = args.replicates or (2 if args.quick else (32 if gpu else 10))
+    E = args.episodes or (3 if args.quick else 6)
+    evals = args.max_evals or (1500 if args.quick else 5000)
+    ppo_steps = args.ppo_steps or (20_000 if args.quick else (2_000_000 if gpu else 400_000))
+    rec = Recorder("blackdrops", quick=args.quick, peers=("brax",))
+
+    cfg, s, driver, total, records = run_blackdrops(R, E, evals)
+    case = f"cartpole-R{R}-E{E}"
+    rec.row(case, "model_fit_s_per_episode", "lower", float(np.median(s["model_fit_s_per_episode"])),
+            compile_s=driver.compile_s, replicates=R, per_replicate=float(
+                np.median(s["model_fit_s_per_episode"]) / R))
+    rec.row(case, "policy_opt_s_per_episode", "lower",
+            float(np.median(s["policy_opt_s_per_episode"])), compile_s=driver.compile_s,
+            replicates=R, max_evals=evals,
+            per_replicate=float(np.median(s["policy_opt_s_per_episode"]) / R))
+    rec.row(case, "experiment_wall_s", "lower", total, compile_s=driver.compile_s,
+            peer="blackdrops C++ (README: needs 8-12 cores; no seconds published)",
+            peer_value=None, replicates=R)
+    rec.row(case, "interaction_s_to_solve", "lower", s["interaction_s_to_solve_median"],
+            solved_fraction=s["solved_fraction"],
+            peer="blackdrops (published, IROS 2017: 16-20 s median)", peer_value=18.0)
+    final = float(np.median(np.asarray(records.reward)[:, -1]))
+    best_so_far = np.maximum.accumulate(np.asarray(records.reward), axis=1)  # [R, E+1]
+    # interaction seconds at which each replicate first reached the median final reward
+    hit = best_so_far >= final
+    first = np.where(hit.any(1), hit.argmax(1) + 1, np.inf) * cfg.task.horizon_s
+    bd_reach = float(np.median(first))
+    if not args.no_ppo:
+        t_reach, best, wall, curve = run_ppo(final, ppo_steps, num_envs=256 if gpu else 32)
+        budget_s = ppo_steps * cfg.task.control_dt
+        rec.row("cartpole-interaction-to-reward", "interaction_s", "lower", bd_reach,
+                peer="brax-ppo", peer_value=t_reach if t_reach is not None else budget_s,
+                target_reward=final, ppo_reached=t_reach is not None,
+                ppo_budget_interaction_s=budget_s, ppo_best_eval_reward=best,
+                ppo_wall_s=wall, ppo_curve=curve,
+                note=None if t_reach is not None else
+                "PPO did not reach the target within its budget: peer_value is the budget "
+                "(a lower bound), so the ratio is a lower bound too")
+    rec.finish(args.json)
+
+
+if __name__ == "__main__":
+    main()

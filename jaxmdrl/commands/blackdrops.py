@@ -1,0 +1,119 @@
+"""``jaxmdrl blackdrops``: Black-DROPS / GP-MI policy search on the MJX cart-pole or pendubot.
+
+Runs R replicates as one vmapped computation, episode by episode (random first
+episode, then model -> optimise -> run), prints a progress line per episode, writes the
+JSON of CONTRACTS.md and a plot of reward against interaction time (median, quartiles).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+NAME = "blackdrops"
+HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
+    parser.add_argument("--episodes", type=int, default=5,
+                        help="learned episodes after the random one (default 5)")
+    parser.add_argument("--replicates", type=int, default=1)
+    parser.add_argument("--prior", default="none", choices=("none", "fixed", "gpmi", "mi"),
+                        help="GP mean: none (zero), fixed (simulator with the wrong phi0), "
+                             "gpmi (simulator with phi fitted jointly), mi (model "
+                             "identification only, no GP)")
+    parser.add_argument("--phi0", type=float, nargs="+", default=None,
+                        help="initial simulator parameters of the prior (default: the "
+                             "task's true values times --phi-factors)")
+    parser.add_argument("--phi-factors", type=float, nargs="+", default=None,
+                        help="wrong-prior factors applied to the true parameters "
+                             "(default: gpmi.WRONG_FACTORS)")
+    parser.add_argument("--policy", default="nn", choices=("nn", "rbf", "linear"))
+    parser.add_argument("--rollouts", type=int, default=1, help="model rollouts per evaluation")
+    parser.add_argument("--max-evals", type=int, default=None,
+                        help="CMA-ES evaluations per optimisation (default: the config's)")
+    parser.add_argument("--backend", default="mjx", choices=("mjx", "analytic"),
+                        help="how the 'real' system is stepped (default MJX)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None, help="write the summary JSON here")
+    parser.add_argument("--plot", default=None,
+                        help="reward-vs-interaction-time plot (default: next to --json, .png)")
+
+
+def build_config(args):
+    from jaxmdrl.methods import blackdrops as bd
+    from jaxmdrl.methods import gpmi
+    from jaxmdrl.policies import make_policy
+    from jaxmdrl.utils import check
+
+    check(args.episodes >= 1, "--episodes must be >= 1")
+    check(args.replicates >= 1, "--replicates must be >= 1")
+    task = bd.make_system(args.system, args.backend)
+    if args.phi0 is not None:
+        phi0 = tuple(args.phi0)
+    else:
+        phi0 = gpmi.wrong_phi(task, args.phi_factors)
+    policy = None
+    if args.policy != "nn":
+        policy = make_policy(args.policy, task.model_input_dim, task.action_dim,
+                             max_u=task.MAX_U, input_limits=task.policy_input_limits())
+    kwargs = dict(task=task, policy=policy, episodes=args.episodes, rollouts=args.rollouts,
+                  prior=args.prior, phi0=phi0)
+    if args.max_evals is not None:
+        check(args.max_evals >= 10, "--max-evals must be >= 10")
+        kwargs["max_evals"] = args.max_evals
+    return bd.system_config(**kwargs).validate()
+
+
+def run(args) -> int:
+    import jax
+    import numpy as np
+
+    from jaxmdrl.methods import blackdrops as bd
+    from jaxmdrl.utils import device_description, write_json_atomic
+
+    config = build_config(args)
+    driver = bd.ReplicatedRun(config, jax.random.key(args.seed), args.replicates)
+    r0 = np.asarray(driver.first.reward)
+    print(f"[blackdrops] {config.task.ASSET} prior={config.prior} R={args.replicates} "
+          f"D={config.policy.num_params} capacity={config.capacity} | random episode: reward "
+          f"median {np.median(r0):.2f} | compile {driver.compile_s:.1f} s", flush=True)
+    recs, timings = [driver.first], []
+    for i, out in enumerate(driver.episodes(), start=1):
+        rec = out["record"]
+        recs.append(rec)
+        timings.append({k: out[k] for k in ("fit_s", "opt_s", "run_s")})
+        rew = np.asarray(rec.reward)
+        solved_any = np.any(np.stack([np.asarray(r.solved) for r in recs]), axis=0)
+        line = (f"episode {i}/{config.episodes}  t={float(np.median(rec.interaction_s)):.0f} s  "
+                f"reward median {np.median(rew):.2f} [{np.quantile(rew, .25):.2f}, "
+                f"{np.quantile(rew, .75):.2f}]  solved {int(solved_any.sum())}/{args.replicates}  "
+                f"fit {out['fit_s']:.1f} s  opt {out['opt_s']:.1f} s")
+        if config.prior in ("fixed", "gpmi", "mi"):
+            line += "  phi " + " ".join(f"{v:.3f}" for v in np.median(np.asarray(rec.phi), 0))
+        print(line, flush=True)
+    records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+    out = bd.summarise(config, records, timings)
+    out["summary"]["compile_s"] = driver.compile_s
+    doc = {"command": NAME, "device": device_description(), "seed": args.seed,
+           "config": {"system": args.system, "episodes": args.episodes,
+                      "replicates": args.replicates, "prior": args.prior,
+                      "phi0": list(config.phi0), "policy": args.policy,
+                      "policy_params": config.policy.num_params, "rollouts": args.rollouts,
+                      "max_evals": config.max_evals, "backend": args.backend,
+                      "capacity": config.capacity},
+           **out}
+    s = out["summary"]
+    print(f"solved {s['solved_fraction'] * 100:.0f}% | interaction to solve (median) "
+          f"{s['interaction_s_to_solve_median']} s | wall per episode "
+          f"{s.get('wall_s_per_episode_median', 0):.1f} s", flush=True)
+    if args.json:
+        write_json_atomic(args.json, doc)
+        print(f"wrote {args.json}")
+    plot = args.plot or (os.path.splitext(args.json)[0] + ".png" if args.json else None)
+    if plot:
+        bd.plot_rewards({config.prior: s}, plot,
+                        title=f"{args.system}: reward vs interaction time")
+        print(f"wrote {plot}")
+    return 0

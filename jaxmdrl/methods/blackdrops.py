@@ -1,0 +1,556 @@
+"""Black-DROPS: black-box data-efficient policy search with GP dynamics models.
+
+Chatzilygeroudis, Rama, Kaushik, Goepp, Vassiliades & Mouret, "Black-Box Data-efficient
+Policy Search for Robotics", IROS 2017 (resibots/blackdrops), and its GP-MI model
+(Chatzilygeroudis & Mouret, ICRA 2018; see :mod:`jaxmdrl.methods.gpmi`).
+
+The loop (``blackdrops.hpp::learn``): one episode with uniformly random actions, then per
+episode (1) fit the dynamics model on all (state, action, state change) tuples, (2)
+optimise the policy on the model with CMA-ES, (3) run it on the system and add the data.
+
+- Model: one GP per state dimension E = S predicting the state change
+  ``s_{t+1} - s_t`` from ``z_t = (features(s_t), u_t)`` (angles as (cos, sin)), SE-ARD
+  kernels, hyper-parameters by maximum likelihood with PILCO's penalty
+  (:func:`jaxmdrl.gp.fit`). Data live in a fixed-capacity :class:`jaxmdrl.gp.GPData`.
+  The prior mean is zero (``prior="none"``), a simulator with fixed, possibly wrong
+  parameters (``"fixed"``), the simulator with parameters fitted jointly with the
+  kernels (``"gpmi"``), or no GP at all: the simulator with parameters fitted by
+  one-step error (``"mi"``, pure model identification).
+- Policy evaluation (paper sec. III-B, eq. 9-10): a rollout on the model draws every
+  step from the GP's predictive distribution, each output clipped to mu +/- sigma
+  (``system.hpp::predict_policy``); the return of one rollout is a noisy measurement of
+  the expected return. The CMA-ES population x rollouts is one vmapped computation.
+- Optimiser: :func:`jaxmdrl.cmaes.minimize` with IPOP restarts, elitism, bounds
+  [-5, 5] and UH-CMA-ES uncertainty handling (``-m -1 -r 1 -b 5 -e 1 -u -s``).
+
+Everything is a pure function of a key and a traced :class:`BlackDropsState`; the
+static :class:`BlackDropsConfig` fixes all sizes. :func:`run` is the whole experiment
+(jittable; vmap it over keys for replicates). The CLI drives the same three phase
+functions episode by episode to time model learning and policy optimisation apart.
+
+Shapes: S state dim, A actions, F model features, Z = F + A GP inputs, C data capacity,
+P CMA-ES population capacity, R rollouts per candidate, T horizon, D policy parameters.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxmdrl import cmaes, gp
+from jaxmdrl.envs._episodic import Episode, EpisodicTask
+from jaxmdrl.policies import NNPolicy, make_policy
+from jaxmdrl.utils import check, dataclass, field, static_field
+
+PRIORS = ("none", "fixed", "gpmi", "mi")
+
+
+@dataclass
+class PriorDelta:
+    """The simulator as a GP mean: ``m(z, log_phi) = step(s, u, exp(log_phi)) - s`` with
+    ``s = task.state_from_input(z[:F])``, ``u = z[F:]`` (GP-MI's ``MeanFunc``). Static
+    and hashable, so the same prior never recompiles."""
+
+    task: EpisodicTask = static_field()
+
+    def __call__(self, z, log_phi):
+        F = self.task.model_input_dim
+        s = self.task.state_from_input(z[:F])
+        return self.task.analytic_step(s, z[F:], jnp.exp(log_phi)) - s
+
+
+@dataclass
+class BlackDropsConfig:
+    """Static settings of a Black-DROPS / GP-MI experiment (changing one recompiles).
+
+    ``task``: the system; ``policy``: a policy of :mod:`jaxmdrl.policies` (default: the
+    reference's NN, 10 tanh units, inputs divided by the task's limits); ``episodes``:
+    learned episodes after the random one; ``capacity``: GP data rows (default all the
+    episodes); ``rollouts``: model rollouts R per candidate evaluation; ``stochastic``:
+    sample the GP (False: mean model, the paper's "No var" ablation); ``bound``: box of
+    the policy parameters; ``sigma0``: initial CMA-ES step size; ``popsize``: CMA-ES
+    lambda0 (0 = 4 + 3 ln D); ``max_restarts``: IPOP restarts; ``max_evals``: evaluation
+    budget of one optimisation; ``tolfun``: CMA-ES f-range stop (on returns);
+    ``prior``: one of ``PRIORS``; ``phi0``: the (wrong) simulator parameters the prior
+    starts from; ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the
+    one-step-error fit (``prior="mi"``).
+    """
+
+    task: EpisodicTask = static_field()
+    policy: object = static_field(default=None)
+    episodes: int = static_field(default=5)
+    capacity: int = static_field(default=0)
+    rollouts: int = static_field(default=1)
+    stochastic: bool = static_field(default=True)
+    bound: float = static_field(default=5.0)
+    sigma0: float = static_field(default=1.0)
+    popsize: int = static_field(default=0)
+    max_restarts: int = static_field(default=1)
+    elitism: bool = static_field(default=True)
+    uncertainty: bool = static_field(default=True)
+    max_evals: int = static_field(default=4000)
+    tolfun: float = static_field(default=1e-6)
+    prior: str = static_field(default="none")
+    phi0: tuple | None = static_field(default=None)
+    fit: gp.FitConfig = static_field(default=gp.FitConfig(
+        optimizer="lbfgs", max_steps=60, restarts=1, penalty=True))
+    mi_steps: int = static_field(default=300)
+
+    def __post_init__(self):
+        if self.policy is None:
+            object.__setattr__(self, "policy", default_policy(self.task))
+        if self.capacity == 0:
+            object.__setattr__(self, "capacity", (self.episodes + 1) * self.task.horizon)
+        if self.phi0 is None:
+            object.__setattr__(self, "phi0", tuple(float(v) for v in self.task.PHI_TRUE))
+
+    def validate(self) -> "BlackDropsConfig":
+        check(self.prior in PRIORS, f"unknown prior {self.prior!r}; choose one of {PRIORS}")
+        check(self.episodes >= 0, "episodes must be >= 0")
+        check(self.rollouts >= 1, "rollouts must be >= 1")
+        check(len(self.phi0) == len(self.task.PHI_NAMES),
+              f"phi0 needs {len(self.task.PHI_NAMES)} values {self.task.PHI_NAMES}")
+        check(all(v > 0 for v in self.phi0), "phi0 values must be positive")
+        return self
+
+    @property
+    def num_inputs(self) -> int:
+        return self.task.model_input_dim + self.task.action_dim
+
+    @property
+    def cmaes_config(self) -> cmaes.CMAESConfig:
+        return cmaes.CMAESConfig(dim=self.policy.num_params, popsize=self.popsize,
+                                 restarts="ipop" if self.max_restarts > 0 else "none",
+                                 max_restarts=max(self.max_restarts, 1),
+                                 elitism=self.elitism, uncertainty=self.uncertainty,
+                                 tolfun=self.tolfun, tolfunhist=self.tolfun)
+
+
+def default_policy(task: EpisodicTask, hidden: int = 10) -> NNPolicy:
+    """The reference's NN policy for ``task``: 10 tanh units, inputs / limits, +/- max_u;
+    activation factor ``af`` 1 (cart-pole) or 5 (pendubot, GP-MI's pendubot.cpp)."""
+    af = 5.0 if task.ASSET == "pendubot" else 1.0
+    return make_policy("nn", task.model_input_dim, task.action_dim, max_u=task.MAX_U,
+                       input_limits=task.policy_input_limits(), hidden=hidden, af=af)
+
+
+def system_config(task: EpisodicTask, policy=None, **kwargs) -> "BlackDropsConfig":
+    """A :class:`BlackDropsConfig` with the defaults used for ``task`` (None values are
+    dropped, so CLI arguments can be passed through)."""
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}
+    return BlackDropsConfig(task=task, policy=policy, **kwargs)
+
+
+@dataclass
+class BlackDropsState:
+    """Traced learning state of one replicate.
+
+    ``data``: GP data (inputs ``[C, Z]``, state changes ``[C, S]``); ``gp_params``: the
+    current hyper-parameters (warm start of the next fit); ``log_phi [len(phi)]``: the
+    simulator parameters of the prior (log); ``policy_params [D]``; ``episode []``
+    episodes run so far (the random one included).
+    """
+
+    data: gp.GPData
+    gp_params: gp.GPParams
+    log_phi: jax.Array
+    policy_params: jax.Array
+    episode: jax.Array
+
+
+@dataclass
+class EpisodeRecord:
+    """What one episode leaves behind (all traced, stacked over episodes by :func:`run`).
+
+    ``reward []`` return on the system (true states), ``rewards [T]`` per step,
+    ``solved []`` the task's acceptance test, ``interaction_s []`` seconds of system
+    time so far, ``model_reward []`` the optimiser's best model return (mean over R
+    rollouts; NaN for the random episode), ``evals []`` model evaluations, ``phi [.]`` the
+    prior's simulator parameters after the fit, ``lml []`` summed log marginal
+    likelihood of the fitted model.
+    """
+
+    reward: jax.Array
+    rewards: jax.Array
+    solved: jax.Array
+    interaction_s: jax.Array
+    model_reward: jax.Array
+    evals: jax.Array
+    phi: jax.Array
+    lml: jax.Array
+    states: jax.Array = field(default=None)
+
+
+# --------------------------------------------------------------------------- models
+
+
+def _initial_gp_params(config: BlackDropsConfig) -> gp.GPParams:
+    S = config.task.state_dim
+    kernel = gp.SquaredExpARD.create(config.num_inputs, lengthscale=1.0, variance=0.1)
+    if config.prior in ("fixed", "gpmi"):
+        mean = gp.ParametricMean(jnp.log(jnp.asarray(config.phi0)), PriorDelta(config.task))
+    else:
+        mean = gp.ZeroMean()
+    return gp.init_params(kernel, mean, num_outputs=S, noise=1e-4)
+
+
+def _fit_config(config: BlackDropsConfig) -> gp.FitConfig:
+    fit = config.fit
+    if config.prior == "fixed":
+        fit = fit.replace(fit_mean=False)
+    return fit
+
+
+def episode_data(task: EpisodicTask, ep: Episode):
+    """GP inputs ``[T, Z]`` and targets ``[T, S]`` (observed state changes) of an episode."""
+    Z = jnp.concatenate([task.model_input(ep.obs[:-1]), ep.actions], axis=-1)
+    return Z, ep.obs[1:] - ep.obs[:-1]
+
+
+def fit_model(key, config: BlackDropsConfig, state: BlackDropsState):
+    """Model learning: fit the prior/GP on ``state.data``.
+
+    Returns ``(state, model, lml)`` where ``model`` is a :class:`jaxmdrl.gp.GPPosterior`
+    (or, for ``prior="mi"``, the fitted ``log_phi``) and ``lml`` the summed log marginal
+    likelihood (the negative one-step squared error for ``"mi"``).
+    """
+    if config.prior == "mi":
+        log_phi, err = fit_model_identification(state.data, config, state.log_phi)
+        return state.replace(log_phi=log_phi), log_phi, -err
+    params, info = gp.fit(key, state.gp_params, state.data, _fit_config(config))
+    post = gp.condition(params, state.data)
+    log_phi = params.mean.phi if config.prior in ("fixed", "gpmi") else state.log_phi
+    return state.replace(gp_params=params, log_phi=log_phi), post, jnp.sum(info.lml)
+
+
+def fit_model_identification(data: gp.GPData, config: BlackDropsConfig, log_phi0):
+    """Pure model identification (GP-MI's ``-DONLYMI`` baseline, ``mi_model.hpp``):
+    ``log_phi`` minimising the mean squared one-step error of the simulator on the data,
+    by Adam on gradients through the simulator (the reference uses Subplex).
+    Returns ``(log_phi, mse)``."""
+    prior = PriorDelta(config.task)
+    mask = data.mask.astype(data.X.dtype)
+    n = jnp.maximum(data.count, 1).astype(data.X.dtype)
+
+    def loss(lp):
+        pred = jax.vmap(prior, in_axes=(0, None))(data.X, lp)
+        err = jnp.sum((pred - data.Y) ** 2, axis=-1)
+        return jnp.sum(jnp.where(mask > 0, err, 0.0)) / n
+
+    opt = optax.adam(0.02)
+
+    def step(carry, _):
+        lp, s = carry
+        g = jax.grad(loss)(lp)
+        u, s = opt.update(g, s, lp)
+        return (optax.apply_updates(lp, u), s), None
+
+    (lp, _), _ = jax.lax.scan(step, (log_phi0, opt.init(log_phi0)), None, length=config.mi_steps)
+    return lp, loss(lp)
+
+
+def model_predict(config: BlackDropsConfig, model, Zq):
+    """Predictive mean and variance ``[M, S]`` of the state change at ``Zq [M, Z]``."""
+    if config.prior == "mi":
+        mean = jax.vmap(PriorDelta(config.task), in_axes=(0, None))(Zq, model)
+        return mean, jnp.zeros_like(mean)
+    return gp.predict(model, Zq)
+
+
+# --------------------------------------------------------------------------- rollouts
+
+
+def sample_delta(key, mean, var):
+    """One draw per entry of N(mean, var) clipped to mean +/- sigma (Black-DROPS'
+    ``predict_policy``); ``mean``, ``var`` ``[M, S]``."""
+    eps = jnp.clip(jax.random.normal(key, mean.shape, mean.dtype), -1.0, 1.0)
+    return mean + jnp.sqrt(var) * eps
+
+
+def model_returns(key, config: BlackDropsConfig, model, params):
+    """Returns of ``params [P, D]`` on the model, ``[P, R]`` (R = ``config.rollouts``).
+
+    Every rollout starts from the task's initial distribution; every step draws
+    ``s_{t+1} = s_t + mu + sigma * clip(eps, -1, 1)``, ``eps ~ N(0, I)`` (per output), or the
+    mean when ``config.stochastic`` is off; the return is the sum of the task's reward of
+    the T states reached. The P x R rollouts advance together: one GP query of P R
+    points per step.
+    """
+    task, policy = config.task, config.policy
+    P, R, S, T = params.shape[0], config.rollouts, task.state_dim, task.horizon
+    key_init, key_steps = jax.random.split(key)
+    s0 = jax.vmap(task.reset)(jax.random.split(key_init, P * R)).reshape(P, R, S)
+
+    def body(carry, _):
+        s, k = carry
+        k, key_step = jax.random.split(k)
+        feats = task.model_input(s)  # [P, R, F]
+        u = jax.vmap(policy.apply)(params, feats)  # [P, R, A]
+        Zq = jnp.concatenate([feats, u], axis=-1).reshape(P * R, -1)
+        mean, var = model_predict(config, model, Zq)
+        delta = sample_delta(key_step, mean, var) if config.stochastic else mean
+        s1 = s + delta.reshape(P, R, S)
+        s1 = jnp.where(jnp.isfinite(s1), s1, s)  # a diverging model step is masked
+        return (s1, k), task.reward(s1)
+
+    _, rewards = jax.lax.scan(body, (s0, key_steps), None, length=T)  # [T, P, R]
+    return jnp.sum(rewards, axis=0)
+
+
+def optimise_policy(key, config: BlackDropsConfig, state: BlackDropsState, model):
+    """Policy optimisation on the model: maximise the mean return of R stochastic
+    rollouts with IPOP-CMA-ES (bounds, elitism, uncertainty handling), from the current
+    parameters. Returns ``(state, result)`` with a :class:`jaxmdrl.cmaes.CMAESResult`."""
+    b = config.bound
+
+    def objective(k, X):
+        return jnp.mean(model_returns(k, config, model, X), axis=-1)
+
+    res = cmaes.minimize(objective, state.policy_params, config.sigma0, key,
+                         config=config.cmaes_config, maximize=True, noisy=True,
+                         lower=-b, upper=b, max_evals=config.max_evals,
+                         ftarget=float("inf"))  # no target (the default -inf is for minimising)
+    # with uncertainty handling the distribution mean is the robust answer (limbo returns
+    # it when handle_uncertainty is on); keep the best-seen one when it is not finite
+    best = cmaes.to_bounds(res.state.mean, -b, b) if config.uncertainty else res.best_x
+    best = jnp.where(jnp.all(jnp.isfinite(best)), best, res.best_x)
+    return state.replace(policy_params=best), res
+
+
+def run_on_system(key, config: BlackDropsConfig, state: BlackDropsState, random: bool = False):
+    """Run the current policy (or uniform random actions) for one episode on the system
+    and add its transitions to the data. Returns ``(state, episode)``."""
+    task, policy = config.task, config.policy
+    if random:
+        ep = task.run_episode(key, task.random_action)
+    else:
+        ep = task.run_episode(key, lambda k, p, o: policy.apply(p, task.model_input(o)),
+                              state.policy_params)
+    Z, dY = episode_data(task, ep)
+    valid = jnp.all(jnp.isfinite(Z), -1) & jnp.all(jnp.isfinite(dY), -1)
+    data = gp.data_add_batch(state.data, Z, dY, valid)
+    return state.replace(data=data, episode=state.episode + 1), ep
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def init(key, config: BlackDropsConfig):
+    """Initial state and the random first episode. Returns ``(state, EpisodeRecord)``."""
+    key_params, key_ep = jax.random.split(key)
+    task = config.task
+    dtype = jnp.result_type(float)
+    state = BlackDropsState(
+        data=gp.data_init(config.capacity, config.num_inputs, task.state_dim, dtype),
+        gp_params=_initial_gp_params(config),
+        log_phi=jnp.log(jnp.asarray(config.phi0, dtype)),
+        policy_params=config.policy.random_params(key_params, config.bound),
+        episode=jnp.zeros((), jnp.int32))
+    state, ep = run_on_system(key_ep, config, state, random=True)
+    nan = jnp.asarray(jnp.nan, dtype)
+    return state, _record(config, state, ep, nan, jnp.zeros((), jnp.int32), nan)
+
+
+def _record(config, state, ep, model_reward, evals, lml) -> EpisodeRecord:
+    task = config.task
+    return EpisodeRecord(reward=jnp.sum(ep.rewards), rewards=ep.rewards,
+                         solved=task.solved(ep.rewards),
+                         interaction_s=state.episode.astype(ep.rewards.dtype) * task.horizon_s,
+                         model_reward=model_reward, evals=evals, phi=jnp.exp(state.log_phi),
+                         lml=lml, states=ep.states)
+
+
+def learning_step(key, config: BlackDropsConfig, state: BlackDropsState):
+    """One learned episode: model -> optimise -> run. Returns ``(state, EpisodeRecord)``."""
+    key_fit, key_opt, key_run = jax.random.split(key, 3)
+    state, model, lml = fit_model(key_fit, config, state)
+    state, res = optimise_policy(key_opt, config, state, model)
+    state, ep = run_on_system(key_run, config, state)
+    return state, _record(config, state, ep, res.best_f, res.evals, lml)
+
+
+def run(key, config: BlackDropsConfig):
+    """The whole experiment (random episode + ``config.episodes`` learned ones) as one
+    pure function: jit it, vmap it over keys for replicates.
+
+    Returns ``(state, records)``; ``records`` is an :class:`EpisodeRecord` whose leaves
+    have a leading axis of ``episodes + 1`` (the random episode first).
+    """
+    key_init, key_loop = jax.random.split(key)
+    state, rec0 = init(key_init, config)
+    def body(carry, _):
+        s, k = carry
+        k, key_step = jax.random.split(k)
+        s, rec = learning_step(key_step, config, s)
+        return (s, k), rec
+
+    (state, _), recs = jax.lax.scan(body, (state, key_loop), None, length=config.episodes)
+    records = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), rec0, recs)
+    return state, records
+
+
+def episodes_to_solve(solved) -> jax.Array:
+    """Index (1-based count of episodes, random one included) of the first solved episode
+    along the last axis of ``solved [..., E]``; ``E + 1`` when never solved."""
+    E = solved.shape[-1]
+    idx = jnp.argmax(solved, axis=-1) + 1
+    return jnp.where(jnp.any(solved, axis=-1), idx, E + 1)
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def make_system(name: str, backend: str = "mjx") -> EpisodicTask:
+    """The task of ``--system name`` (``cartpole`` or ``pendubot``)."""
+    from jaxmdrl.envs.cartpole import CartPole
+    from jaxmdrl.envs.pendubot import Pendubot
+
+    systems = {"cartpole": CartPole, "pendubot": Pendubot}
+    check(name in systems, f"unknown system {name!r}; choose one of {sorted(systems)}")
+    check(backend in ("mjx", "analytic"), f"unknown backend {backend!r}; use mjx or analytic")
+    return systems[name](backend=backend)
+
+
+class ReplicatedRun:
+    """Episode-by-episode driver of R replicates (one vmapped, compiled call per phase).
+
+    ``phases`` are compiled ahead of time (:attr:`compile_s`), so the wall times of model
+    learning, policy optimisation and the system episode are measured apart, per episode,
+    for the whole batch of replicates. :meth:`episodes` yields one dict per episode.
+    """
+
+    def __init__(self, config: BlackDropsConfig, key, replicates: int):
+        import time
+
+        self.config = config
+        self.R = replicates
+        keys = jax.random.split(key, replicates + 1)
+        self._key = keys[0]
+        keys_rep = keys[1:]
+        t0 = time.perf_counter()
+        init_v = jax.jit(jax.vmap(lambda k: init(k, config)))
+        self.state, rec = init_v(keys_rep)
+        jax.block_until_ready(self.state)
+        self.init_s = time.perf_counter() - t0
+        self.first = rec
+        fit_v = jax.jit(jax.vmap(lambda k, s: fit_model(k, config, s)))
+        opt_v = jax.jit(jax.vmap(lambda k, s, m: optimise_policy(k, config, s, m)))
+        run_v = jax.jit(jax.vmap(lambda k, s: run_on_system(k, config, s)))
+        k = jax.random.split(jax.random.key(0), replicates)
+        t0 = time.perf_counter()
+        self._fit = fit_v.lower(k, self.state).compile()
+        _, model_shape, _ = jax.eval_shape(fit_v, k, self.state)
+        self._opt = opt_v.lower(k, self.state, model_shape).compile()
+        self._run = run_v.lower(k, self.state).compile()
+        self.compile_s = time.perf_counter() - t0
+
+    def episodes(self):
+        import time
+
+        for _ in range(self.config.episodes):
+            self._key, kf, ko, kr = jax.random.split(self._key, 4)
+            kf, ko, kr = (jax.random.split(k, self.R) for k in (kf, ko, kr))
+            t0 = time.perf_counter()
+            state, model, lml = self._fit(kf, self.state)
+            jax.block_until_ready((state, model))
+            t1 = time.perf_counter()
+            state, res = self._opt(ko, state, model)
+            jax.block_until_ready(state)
+            t2 = time.perf_counter()
+            state, ep = self._run(kr, state)
+            jax.block_until_ready(ep)
+            t3 = time.perf_counter()
+            self.state = state
+            rec = jax.vmap(lambda s, e, mr, ev, l: _record(self.config, s, e, mr, ev, l))(
+                state, ep, res.best_f, res.evals, lml)
+            yield {"record": rec, "fit_s": t1 - t0, "opt_s": t2 - t1, "run_s": t3 - t2}
+
+
+def summarise(config: BlackDropsConfig, records: EpisodeRecord, timings=None) -> dict:
+    """The ``blackdrops`` JSON of CONTRACTS.md from stacked records (leaves ``[R, E+1, ...]``).
+
+    ``timings``: optional list (one per learned episode) of dicts with ``fit_s``, ``opt_s``,
+    ``run_s`` (wall seconds of the whole replicated batch).
+    """
+    import numpy as np
+
+    task = config.task
+    reward = np.asarray(records.reward)  # [R, E+1]
+    solved = np.asarray(records.solved)
+    inter = np.asarray(records.interaction_s)
+    R, E1 = reward.shape
+    n_solve = np.asarray(episodes_to_solve(jnp.asarray(solved)))  # [R], E1 + 1 = never
+    ok = n_solve <= E1
+    t_solve = np.where(ok, n_solve * task.horizon_s, np.inf)
+    med = float(np.median(t_solve))
+    phi = np.asarray(records.phi)[:, -1]  # [R, len(phi)]
+    phi_true = np.asarray(task.PHI_TRUE)
+    summary = {
+        "system": task.ASSET,
+        "prior": config.prior,
+        "replicates": R,
+        "solved_fraction": float(np.mean(ok)),
+        "interaction_s_to_solve_median": med if np.isfinite(med) else None,
+        "episodes_to_solve_median": float(np.median(np.where(ok, n_solve, np.inf)))
+        if np.mean(ok) >= 0.5 else None,
+        "episodes": E1,
+        "interaction_s_per_episode": task.horizon_s,
+        "reward_per_episode_median": np.median(reward, 0).tolist(),
+        "reward_per_episode_q25": np.quantile(reward, 0.25, 0).tolist(),
+        "reward_per_episode_q75": np.quantile(reward, 0.75, 0).tolist(),
+        "interaction_s": np.median(inter, 0).tolist(),
+        "best_possible_reward_per_step": 1.0,
+    }
+    if config.prior in ("fixed", "gpmi", "mi"):
+        summary["phi_names"] = list(task.PHI_NAMES)
+        summary["phi0"] = list(config.phi0)
+        summary["phi_true"] = phi_true.tolist()
+        summary["phi_final_median"] = np.median(phi, 0).tolist()
+        rel = np.abs(phi / phi_true - 1.0)
+        summary["phi_rel_error_max_median"] = float(np.median(rel.max(-1)))
+    if timings:
+        fit_s = [t["fit_s"] for t in timings]
+        opt_s = [t["opt_s"] for t in timings]
+        run_s = [t["run_s"] for t in timings]
+        wall = [a + b + c for a, b, c in zip(fit_s, opt_s, run_s)]
+        summary["wall_s_per_episode_median"] = float(np.median(wall))
+        summary["model_fit_s_per_episode"] = fit_s
+        summary["policy_opt_s_per_episode"] = opt_s
+        summary["system_run_s_per_episode"] = run_s
+        summary["wall_s_note"] = f"wall seconds of one episode for all {R} replicates (vmapped)"
+    reps = []
+    for r in range(R):
+        reps.append({
+            "reward_per_episode": reward[r].tolist(),
+            "solved_per_episode": solved[r].astype(bool).tolist(),
+            "episodes_to_solve": int(n_solve[r]) if ok[r] else None,
+            "interaction_s_to_solve": float(t_solve[r]) if ok[r] else None,
+            "model_reward_per_episode": np.asarray(records.model_reward)[r].tolist(),
+            "evals_per_episode": np.asarray(records.evals)[r].tolist(),
+            "phi_final": phi[r].tolist(),
+        })
+    return {"summary": summary, "replicates": reps}
+
+
+def plot_rewards(summaries: dict, path: str, title: str = "") -> None:
+    """Reward against interaction time, median and quartiles over replicates (one curve
+    per entry of ``summaries``: label -> summary dict), as in the reference's figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, s in summaries.items():
+        t = s["interaction_s"]
+        ax.plot(t, s["reward_per_episode_median"], marker="o", label=label)
+        ax.fill_between(t, s["reward_per_episode_q25"], s["reward_per_episode_q75"], alpha=0.25)
+    ax.set_xlabel("interaction time (s)")
+    ax.set_ylabel("episode reward on the system")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

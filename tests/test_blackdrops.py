@@ -1,0 +1,88 @@
+"""Black-DROPS and GP-MI: rollout sampling statistics, model rollouts against a NumPy loop,
+model identification / joint GP-MI fit recovering the pendubot's parameters, and a short
+jitted, vmapped learning run that clearly beats the random episode."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmdrl import gp
+from jaxmdrl.envs.cartpole import CartPole
+from jaxmdrl.envs.pendubot import Pendubot
+from jaxmdrl.methods import blackdrops as bd
+from jaxmdrl.methods import gpmi
+
+
+@pytest.mark.x64
+def test_sample_delta_is_clipped_gaussian():
+    # eps ~ N(0, 1) clipped to [-1, 1]: E = 0, E[eps^2] = P(|x|<1) Var_trunc + P(|x|>1)
+    # = 0.682689 * (1 - 2 * 0.241971 / 0.682689) + 0.317311 = 0.516058 -> sd 0.718372
+    key = jax.random.key(0)
+    mean = jnp.array([[1.0, -2.0, 0.0]])
+    var = jnp.array([[0.04, 1.0, 0.0]])
+    d = jax.jit(jax.vmap(lambda k: bd.sample_delta(k, mean, var)[0]))(jax.random.split(key, 20000))
+    sd = np.sqrt(np.asarray(var[0]))
+    assert np.all(np.abs(np.asarray(d) - np.asarray(mean[0])) <= sd + 1e-6)  # mu +/- sigma
+    np.testing.assert_allclose(d.mean(0), mean[0], atol=0.02)
+    np.testing.assert_allclose(d.std(0), 0.718372 * sd, rtol=0.02, atol=1e-7)
+
+
+def _random_data(task, key, episodes, capacity):
+    data = gp.data_init(capacity, task.model_input_dim + 1, task.state_dim)
+    for k in jax.random.split(key, episodes):
+        ep = task.run_episode(k, task.random_action)
+        Z, dY = bd.episode_data(task, ep)
+        data = gp.data_add_batch(data, Z, dY)
+    return data
+
+
+def test_mean_model_rollout_matches_numpy_loop():
+    task = CartPole(backend="analytic", init_std=0.0, horizon_s=1.5)  # 15 steps
+    cfg = bd.BlackDropsConfig(task=task, episodes=1, stochastic=False).validate()
+    data = _random_data(task, jax.random.key(1), 1, cfg.capacity)
+    params = gp.init_params(gp.SquaredExpARD.create(6, 1.0, 0.1), gp.ZeroMean(), 4, 1e-4)
+    post = gp.condition(params, data)
+    theta = cfg.policy.random_params(jax.random.key(2), 1.0)
+    got = bd.model_returns(jax.random.key(3), cfg, post, theta[None])[0, 0]
+    @jax.jit
+    def features_action(s):
+        feats = task.model_input(s)
+        return jnp.concatenate([feats, cfg.policy.apply(theta, feats)])
+
+    predict_mean = jax.jit(gp.predict_mean)
+    s, total = np.zeros(4, np.float32), 0.0  # deterministic start (init_std = 0)
+    for _ in range(task.horizon):  # one step at a time, on the host
+        z = features_action(jnp.asarray(s))
+        s = s + np.asarray(predict_mean(post, z[None])[0])
+        x, th = float(s[0]), float(s[1])  # reward by its formula: tip (x - l sin, -l cos)
+        d2 = (x - 0.5 * np.sin(th)) ** 2 + (-0.5 * np.cos(th) - 0.5) ** 2
+        total += np.exp(-0.5 * d2 / 0.25**2)
+    np.testing.assert_allclose(float(got), total, rtol=1e-3, atol=1e-4)
+
+
+def test_model_identification_and_gpmi_recover_pendubot_parameters():
+    task = Pendubot(backend="analytic", horizon_s=1.0)  # 20 steps per episode
+    data = _random_data(task, jax.random.key(4), 3, 60)
+    phi0 = gpmi.wrong_phi(task)  # +40 %, -40 %, +30 %, -35 %
+    phi_mi, _ = jax.jit(lambda d: gpmi.identify(task, d, phi0, steps=400))(data)
+    assert float(jnp.max(gpmi.phi_relative_error(task, phi_mi))) < 0.05
+    _, phi, _ = jax.jit(lambda k, d: gpmi.fit_joint(k, task, d, phi0))(jax.random.key(5), data)
+    err = np.asarray(gpmi.phi_relative_error(task, phi))
+    assert err.max() < 0.10, (np.asarray(phi), err)
+
+
+def test_short_learning_run_beats_random_episode():
+    task = CartPole(backend="analytic")
+    cfg = bd.BlackDropsConfig(task=task, episodes=2, max_evals=1000).validate()
+    run = jax.jit(jax.vmap(lambda k: bd.run(k, cfg)))
+    state, rec = run(jax.random.split(jax.random.key(6), 2))
+    reward = np.asarray(rec.reward)  # [2 replicates, 3 episodes]
+    assert reward.shape == (2, 3)
+    assert int(state.data.count[0]) == 3 * task.horizon  # fixed capacity, filled row by row
+    np.testing.assert_allclose(rec.interaction_s[0], [4.0, 8.0, 12.0])
+    # random actions from hanging: ~0 (tip ~1 m below the target: e^-8 per step); after
+    # two learned episodes (1000 model evaluations each) the pole swings up: per-step
+    # rewards near the top (~0.3-1) add up to > 1 within the 40 steps
+    assert np.all(reward[:, 0] < 0.1)
+    assert np.all(reward[:, 1:].max(axis=1) > np.maximum(1.0, 20 * reward[:, 0]))
