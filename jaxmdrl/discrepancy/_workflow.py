@@ -50,6 +50,7 @@ class DiscrepancyConfig:
     fit_iters: int = 10
     min_gain: float = 0.05
     explained_fraction: float = 0.5
+    max_candidates: int = 40
     predictable_r2: float = 0.1
     gp: bool = True
 
@@ -127,6 +128,37 @@ def _contacts(m, meas, starts):
     return out if out.std() > 0 else None
 
 
+def _prune(m, lib, ar, max_candidates):
+    cands = list(lib.candidates)
+    if len(cands) <= max_candidates:
+        return cands
+    share = np.mean(ar ** 2, axis=0) * np.diag(_mass_diag(m))
+    order = list(np.argsort(-share))
+    keep_dofs: set[int] = set()
+    out: list = []
+    for d in order:
+        keep_dofs.add(int(d))
+        bodies = {int(m.dof_bodyid[k]) for k in keep_dofs}
+        chain = set()
+        for b in bodies:
+            while b > 0:
+                chain.add(b)
+                b = int(m.body_parentid[b])
+        out = [c for c in cands
+               if (c.dof in keep_dofs) or (c.name == "body_mass" and c.obj in chain)]
+        if len(out) >= max_candidates:
+            break
+    return out
+
+
+def _mass_diag(m):
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    dense = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, dense)
+    return dense
+
+
 def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig = DiscrepancyConfig(),
             progress: Callable[[str], None] | None = None) -> DiscrepancyResult:
     """Run the whole workflow on checked data ``meas`` for model ``m`` (see module doc)."""
@@ -172,7 +204,9 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     say("localising the residual")
     loc = _localise.localise(m, meas, starts, ar, cfg0.L, contacts=_contacts(m, meas, starts))
 
-    # 3-4. greedy selection
+    # 3-4. greedy selection (on a large model, only candidates acting on the dofs that
+    # carry most of the one-step residual, and the bodies above them, are screened)
+    pool = _prune(m, lib, ar, cfg0.max_candidates)
     chosen: list[_effects.Candidate] = []
     theta = theta0.copy()
     cur_e = e0
@@ -182,7 +216,7 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     last_fit = None
     screen_chunk = tr_chunks[0]
     for rnd in range(cfg0.max_effects):
-        remaining = [c for c in lib.candidates if c not in chosen]
+        remaining = [c for c in pool if c not in chosen]
         if not remaining:
             break
         say(f"round {rnd + 1}: screening {len(remaining)} candidate effects")
@@ -290,6 +324,7 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
         "residual_predictability_r2": {"before": r2_before, "after": r2_after},
         "localisation": loc,
         "rounds": rounds,
+        "candidates_screened": [c.key for c in pool],
         "wall_s": None,
     }
     extras = {"sim": sim, "w": w, "eps": eps, "train": train, "held": held, "H": H,
