@@ -16,10 +16,13 @@ state is left unchanged), and ``bo_run`` = the whole run as one ``lax.scan``::
     run = jax.jit(lambda k: bo.bo_run(k, params, objective, space, config))
     state, metrics = jax.vmap(run)(jax.random.split(key, 10))   # 10 replicates
 
+Test functions (maximisation on the unit cube): :func:`branin`, :func:`hartmann6`.
+
 IT&E's stopping rule: ``BOConfig(stop_ratio=0.9)``; ``state.done`` says when to stop, so
 ``lax.while_loop(lambda s: ~s.done, ...)`` also works.
 """
 
+from jaxmdrl.bo._functions import BRANIN_MAX, HARTMANN6_MAX, branin, hartmann6
 from jaxmdrl.bo._acquisition import EI, GPUCB, UCB, expected_improvement, ucb
 from jaxmdrl.bo._loop import BOConfig, BOState, bo_ask, bo_init, bo_run, bo_step, bo_tell
 from jaxmdrl.bo._optimize import (Box, Candidates, argmax_box, argmax_candidates,
@@ -28,5 +31,6 @@ from jaxmdrl.bo._optimize import (Box, Candidates, argmax_box, argmax_candidates
 __all__ = [
     "UCB", "GPUCB", "EI", "ucb", "expected_improvement",
     "Box", "Candidates", "argmax_box", "argmax_candidates", "candidate_scores",
+    "branin", "hartmann6", "BRANIN_MAX", "HARTMANN6_MAX",
     "BOConfig", "BOState", "bo_init", "bo_ask", "bo_tell", "bo_step", "bo_run",
 ]

@@ -105,6 +105,17 @@ def _max_mean(key, post: GPPosterior, space, config: BOConfig):
     return jnp.max(jnp.where(valid, predict_mean(post, pts)[:, config.output], -jnp.inf))
 
 
+def _append_or_refit(post: GPPosterior, x, y) -> GPPosterior:
+    """Incremental O(C^2) update; a full refit instead when the new pivot of the factor
+    came out below half the noise variance (cancellation in float32) or not finite."""
+    n = jnp.minimum(post.data.count, post.data.capacity - 1)
+    new = append(post, x, y)
+    pivot2 = new.chol[:, n, n] ** 2
+    ok = jnp.all(jnp.isfinite(new.chol_inv[:, n]))
+    ok &= jnp.all(pivot2 >= 0.5 * jnp.exp(post.params.log_noise))
+    return jax.lax.cond(ok, lambda: new, lambda: condition(post.params, new.data, post.jitter))
+
+
 def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
             refit=None) -> BOState:
     """Record trial ``x [D]`` -> ``y [E]`` (or scalar): incremental GP update, optional
@@ -118,7 +129,7 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
     E = state.post.params.num_outputs
     y = jnp.broadcast_to(jnp.asarray(y, state.best_y.dtype), (E,))
     x = jnp.asarray(x, state.best_x.dtype)
-    post = append(state.post, x, y)
+    post = _append_or_refit(state.post, x, y)
     t = state.num_trials + 1
     if config.hp_period > 0:
         if refit is None:

@@ -1,6 +1,6 @@
 """Hyper-parameter fitting: maximise the log marginal likelihood (R&W eq. 5.8).
 
-L-BFGS (``optax.lbfgs`` with its zoom line search) or Adam over the log-space leaves
+L-BFGS (``_lbfgs``: two-loop recursion, Armijo backtracking) or Adam (optax) over the log-space leaves
 of :class:`GPParams`, from ``restarts`` starting points vmapped in one compiled call:
 the given parameters and ``restarts - 1`` log-normal perturbations of them. Outputs are
 fitted as E independent problems (vmapped) unless the mean has shared parameters
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxmdrl.gp._data import GPData
+from jaxmdrl.gp._lbfgs import lbfgs_minimise
 from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
 from jaxmdrl.utils import dataclass, static_field
 
@@ -38,7 +39,7 @@ class FitConfig:
     below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
     ``restart_scale``: std of the log-space perturbation of the other starts;
     ``fit_noise`` / ``fit_mean``: whether noise / mean parameters move; ``min_noise``:
-    lower bound of the noise variance relative to the variance of the targets (default
+    lower bound of the noise variance relative to the kernel's prior variance (default
     1e-10 in float64, 1e-5 in float32, where a smaller noise makes the Cholesky fail);
     ``penalty``: add the PILCO length-scale / signal-to-noise penalty.
     """
@@ -89,6 +90,11 @@ def pilco_penalty(params: GPParams, x_std, power=30.0, ls_ratio=100.0, snr=500.0
     return total
 
 
+def _log_signal(p: GPParams, X):
+    """log of the prior variance ``k(x, x)`` per output ``[E]`` (at the first input)."""
+    return jnp.log(jnp.maximum(jax.vmap(lambda k: k.diag(X[:1])[0])(p.kernel), 1e-30))
+
+
 def _hinge(a, lo, hi):
     return jnp.sum(jnp.maximum(a - hi, 0.0) ** 2 + jnp.maximum(lo - a, 0.0) ** 2)
 
@@ -136,22 +142,7 @@ def _minimise(objective, p0, config: FitConfig):
         return p, objective(p), jnp.asarray(config.max_steps)
     if config.optimizer != "lbfgs":
         raise ValueError(f"unknown optimizer {config.optimizer!r}; use 'lbfgs' or 'adam'")
-    opt = optax.lbfgs()
-    vg = optax.value_and_grad_from_state(objective)
-
-    def cond(carry):
-        _, _, i, gnorm = carry
-        return (i < config.max_steps) & (gnorm > config.tol)
-
-    def body(carry):
-        p, s, i, _ = carry
-        v, g = vg(p, state=s)
-        u, s = opt.update(g, s, p, value=v, grad=g, value_fn=objective)
-        return optax.apply_updates(p, u), s, i + 1, optax.tree_utils.tree_norm(g)
-
-    inf = jnp.asarray(jnp.inf, jax.tree_util.tree_leaves(p0)[0].dtype)
-    p, _, steps, _ = jax.lax.while_loop(cond, body, (p0, opt.init(p0), jnp.asarray(0), inf))
-    return p, objective(p), steps
+    return lbfgs_minimise(objective, p0, config.max_steps, config.tol)
 
 
 def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
@@ -168,13 +159,12 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
     n = jnp.maximum(data.count, 1).astype(dtype)
     ymean = data_mean(data)
     Yres = jnp.where(mask[:, None], data.Y - params.mean.fixed(X, ymean), 0.0)  # [C, E]
-    yvar = jnp.sum(jnp.where(mask[:, None], (data.Y - ymean) ** 2, 0.0), 0) / n  # [E]
-    log_noise_lo = math.log(_min_noise(config, dtype)) + jnp.log(jnp.maximum(yvar, 1e-12))
+    log_rel_lo = math.log(_min_noise(config, dtype))
     x_std = jnp.sqrt(jnp.sum(jnp.where(mask[:, None], (X - jnp.sum(X, 0) / n) ** 2, 0.0), 0) / n)
     x_std = jnp.maximum(x_std, 1e-6)
     E = params.num_outputs
 
-    def objective_for(Ysub, noise_lo):
+    def objective_for(Ysub):
         def objective(p: GPParams):
             if not config.fit_noise:
                 p = GPParams(p.kernel, p.mean, jax.lax.stop_gradient(p.log_noise))
@@ -188,30 +178,29 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
                                           config.snr)
             val = val + _HINGE * sum(_hinge(a, _LOG_LO, _LOG_HI)
                                      for a in jax.tree_util.tree_leaves(p.kernel))
-            val = val + _HINGE * _hinge(p.log_noise, noise_lo, _LOG_HI)
+            val = val + _HINGE * _hinge(p.log_noise - _log_signal(p, X), log_rel_lo, _LOG_HI)
             val = val / n
             return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))
         return objective
 
     starts = _perturb(key, params, config)  # leaves [R, ...]
     if params.mean.shared:
-        obj = objective_for(Yres, log_noise_lo)
+        obj = objective_for(Yres)
         p, vals, steps = jax.vmap(lambda p0: _minimise(obj, p0, config))(starts)
         best = jnp.argmin(vals)
         out = jax.tree_util.tree_map(lambda a: a[best], p)
     else:
-        def solve(p0_e, y_e, lo_e):  # one output, leaves with a leading axis of size 1
+        def solve(p0_e, y_e):  # one output, leaves with a leading axis of size 1
             p0_e = jax.tree_util.tree_map(lambda a: a[None], p0_e)
-            p, v, s = _minimise(objective_for(y_e[:, None], lo_e[None]), p0_e, config)
+            p, v, s = _minimise(objective_for(y_e[:, None]), p0_e, config)
             return jax.tree_util.tree_map(lambda a: a[0], p), v, s
 
         # vmap over restarts (axis 0 of every leaf) and outputs (axis 1; data column e).
-        per_output = jax.vmap(solve, in_axes=(0, 1, 0))
-        p, vals, steps = jax.vmap(per_output, in_axes=(0, None, None))(
-            starts, Yres, log_noise_lo)  # [R, E]
+        per_output = jax.vmap(solve, in_axes=(0, 1))
+        p, vals, steps = jax.vmap(per_output, in_axes=(0, None))(starts, Yres)  # [R, E]
         best = jnp.argmin(vals, axis=0)  # [E]
         out = jax.tree_util.tree_map(lambda a: a[best, jnp.arange(E)], p)
-    out = _clip(out, log_noise_lo)
+    out = _clip(out, log_rel_lo + _log_signal(out, X))
     R = jnp.where(mask[:, None], Yres - out.mean.trainable(X, E), 0.0)
     lml = _lml_outputs(out, X, R, mask, data.count, jitter)
     return out, FitInfo(lml, vals, steps)

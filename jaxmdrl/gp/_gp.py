@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxmdrl.gp._data import GPData, data_add
 from jaxmdrl.gp._kernels import Kernel
-from jaxmdrl.gp._linalg import tril_inverse
+from jaxmdrl.gp._linalg import cholesky, tril_inverse
 from jaxmdrl.gp._means import DataMean, Mean
 from jaxmdrl.utils import dataclass, static_field
 
@@ -103,7 +103,7 @@ def _residuals(params: GPParams, X, Y, mask, ymean):
 def _cholesky(K):
     """Cholesky factor of ``K [C, C]``; when it fails (float32, near-singular K), retried
     with diagonal jitter ``1e-6 * mean(diag K) * 10^j``, j = 0..5, until it succeeds."""
-    L = jnp.linalg.cholesky(K)
+    L = cholesky(K)
     scale = 1e-6 * jnp.mean(jnp.diagonal(K))
     eye = jnp.eye(K.shape[0], dtype=K.dtype)
 
@@ -112,7 +112,7 @@ def _cholesky(K):
 
     def retry(c):
         _, j = c
-        return jnp.linalg.cholesky(K + scale * (10.0 ** j) * eye), j + 1
+        return cholesky(K + scale * (10.0 ** j) * eye), j + 1
 
     L, _ = jax.lax.while_loop(failed, retry, (L, jnp.asarray(0, jnp.int32)))
     return L

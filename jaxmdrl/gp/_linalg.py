@@ -9,7 +9,51 @@ Stability of Numerical Algorithms*, 2nd ed., sec. 14.2), as batched matrix produ
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+
+@custom_vmap
+def _cholesky(K):
+    return jnp.linalg.cholesky(K)
+
+
+@_cholesky.def_vmap
+def _cholesky_vmap(axis_size, in_batched, K):
+    (batched,) = in_batched
+    if not batched:
+        return _cholesky(K), False
+    if jax.default_backend() == "cpu":
+        return jax.lax.map(_cholesky, K), True
+    return jnp.linalg.cholesky(K), True
+
+
+@jax.custom_jvp
+def cholesky(K):
+    """Lower Cholesky factor of a symmetric positive-definite ``K [C, C]``.
+
+    Same as ``jnp.linalg.cholesky``, except under ``vmap`` on a CPU, where the batch is
+    factored one matrix after another (``lax.map``). The batched LAPACK kernel of
+    jaxlib 0.10 splits its batch over the intra-op thread pool and waits for it; two such
+    kernels running side by side (the thunk executor runs independent ops concurrently)
+    can take every pool thread and wait for each other forever. One matrix at a time
+    never enters that path. Other platforms keep the batched kernel.
+
+    Differentiable: ``dL = L Phi(L^-1 dK L^-T)``, Phi = lower triangle with half the
+    diagonal (Murray 2016, "Differentiation of the Cholesky decomposition", eq. 8).
+    """
+    return _cholesky(K)
+
+
+@cholesky.defjvp
+def _cholesky_jvp(primals, tangents):
+    (K,), (dK,) = primals, tangents
+    L = _cholesky(K)
+    Linv = tril_inverse(L)
+    S = Linv @ (0.5 * (dK + dK.T)) @ Linv.T
+    phi = jnp.tril(S) - 0.5 * jnp.diag(jnp.diagonal(S))
+    return L, L @ phi
 
 
 def tril_inverse(L):

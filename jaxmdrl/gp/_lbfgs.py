@@ -1,0 +1,104 @@
+"""A compact L-BFGS for the small, smooth problems of GP hyper-parameter fitting.
+
+Nocedal & Wright, *Numerical Optimization* (2nd ed.): Algorithm 7.4 (two-loop recursion,
+memory ``m``, initial scaling ``H0 = s^T y / y^T y``, eq. 7.20) with a backtracking
+Armijo line search (Algorithm 3.1, c1 = 1e-4, halving). ``optax.lbfgs`` gives the same
+iterates with a zoom line search, but under the nested vmaps of ``gp.fit`` it traced and
+compiled several times slower; this one is a single ``while_loop`` over flat arrays.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+
+def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
+                   max_backtracks: int = 10):
+    """Minimise ``fun(pytree) -> scalar`` from ``x0``.
+
+    Stops after ``max_steps`` iterations, when the gradient norm is below ``tol``, or when
+    a line search finds no decrease. Returns ``(x, f(x), steps)``.
+    """
+    flat0, unravel = ravel_pytree(x0)
+    dtype = flat0.dtype
+    n = flat0.shape[0]
+    m = memory
+
+    def f_flat(z):
+        return fun(unravel(z))
+
+    vg = jax.value_and_grad(f_flat)
+
+    def direction(g, S, Y, rho, k, head):
+        def first(j, carry):
+            q, alphas = carry
+            idx = (head - 1 - j) % m
+            use = j < k
+            a = jnp.where(use, rho[idx] * jnp.dot(S[idx], q), 0.0)
+            return q - a * Y[idx], alphas.at[idx].set(a)
+
+        q, alphas = jax.lax.fori_loop(0, m, first, (g, jnp.zeros(m, dtype)))
+        last = (head - 1) % m
+        sy, yy = jnp.dot(S[last], Y[last]), jnp.dot(Y[last], Y[last])
+        gamma = jnp.where(k > 0, sy / jnp.maximum(yy, 1e-30), 1.0)
+        r = gamma * q
+
+        def second(j, r):
+            idx = (head - k + j) % m
+            use = j < k
+            b = rho[idx] * jnp.dot(Y[idx], r)
+            return jnp.where(use, r + S[idx] * (alphas[idx] - b), r)
+
+        return -jax.lax.fori_loop(0, m, second, r)
+
+    def cond(c):
+        return (c["i"] <= max_steps) & ~c["stop"]
+
+    def body(c):
+        x, f, g = c["x"], c["f"], c["g"]
+        d = direction(g, c["S"], c["Y"], c["rho"], c["k"], c["head"])
+        gd = jnp.dot(g, d)
+        bad = ~(gd < 0) | ~jnp.all(jnp.isfinite(d))
+        d = jnp.where(bad, -g, d)
+        gd = jnp.where(bad, -jnp.dot(g, g), gd)
+        # first step (no curvature yet): a unit-length move
+        t0 = jnp.where((c["k"] == 0) | bad, 1.0 / jnp.maximum(jnp.linalg.norm(g), 1e-30), 1.0)
+
+        def ls_cond(s):
+            t, fn, gn, j = s
+            return (j == 0) | ((j < max_backtracks) & ~(fn <= f + 1e-4 * t * gd))
+
+        def ls_body(s):
+            t, _, _, j = s
+            t = jnp.where(j == 0, t, 0.5 * t)
+            fn, gn = vg(x + t * d)
+            return t, fn, gn, j + 1
+
+        t, fn, gn, _ = jax.lax.while_loop(ls_cond, ls_body, (t0, f, g, 0))
+        ok = (fn <= f + 1e-4 * t * gd) & jnp.isfinite(fn) & jnp.all(jnp.isfinite(gn))
+        first = ~jnp.isfinite(f)
+        x_new = jnp.where(ok, x + t * d, x)
+        f_new = jnp.where(ok, fn, f)
+        g_new = jnp.where(ok, gn, g)
+        s, y = x_new - x, g_new - g
+        sy = jnp.dot(s, y)
+        store = ok & ~first & (sy > 1e-10 * jnp.dot(y, y))
+        head = c["head"]
+        S = jnp.where(store, c["S"].at[head].set(s), c["S"])
+        Y = jnp.where(store, c["Y"].at[head].set(y), c["Y"])
+        rho = jnp.where(store, c["rho"].at[head].set(1.0 / jnp.where(store, sy, 1.0)), c["rho"])
+        stop = (~ok) | (jnp.linalg.norm(g_new) < tol)
+        return {"x": x_new, "f": f_new, "g": g_new, "S": S, "Y": Y, "rho": rho,
+                "k": jnp.where(store, jnp.minimum(c["k"] + 1, m), c["k"]),
+                "head": jnp.where(store, (head + 1) % m, head), "i": c["i"] + 1, "stop": stop}
+
+    # Iteration 0 evaluates f and its gradient at x0 (f = inf, g = 0 make its "step" a
+    # zero move that is always accepted), so ``vg`` is traced once, inside the loop.
+    init = {"x": flat0, "f": jnp.asarray(jnp.inf, dtype), "g": jnp.zeros_like(flat0),
+            "S": jnp.zeros((m, n), dtype), "Y": jnp.zeros((m, n), dtype),
+            "rho": jnp.zeros(m, dtype), "k": jnp.asarray(0), "head": jnp.asarray(0),
+            "i": jnp.asarray(0), "stop": jnp.asarray(False)}
+    out = jax.lax.while_loop(cond, body, init)
+    return unravel(out["x"]), out["f"], jnp.maximum(out["i"] - 1, 0)

@@ -1,0 +1,318 @@
+"""jaxmdrl.gp against float64 references: a NumPy transcription of Rasmussen & Williams
+Algorithm 2.1 and scikit-learn's GaussianProcessRegressor; invariants of the
+fixed-capacity data set (padding, no recompilation, incremental append)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, Matern, WhiteKernel
+from sklearn.gaussian_process.kernels import ConstantKernel as SkConstant
+
+from jaxmdrl import gp
+
+
+# --------------------------------------------------------------------------- references
+def np_se_ard(A, B, ls, var):
+    d = (A[:, None, :] - B[None, :, :]) / ls
+    return var * np.exp(-0.5 * np.sum(d * d, -1))
+
+
+def np_matern52(A, B, ls, var):
+    d = (A[:, None, :] - B[None, :, :]) / ls
+    r = np.sqrt(np.sum(d * d, -1))
+    return var * (1 + np.sqrt(5) * r + 5.0 / 3.0 * r ** 2) * np.exp(-np.sqrt(5) * r)
+
+
+def rw_alg21(K, y, Ks, kss, noise):
+    """Rasmussen & Williams (2006) Algorithm 2.1, in NumPy float64."""
+    n = len(y)
+    L = np.linalg.cholesky(K + noise * np.eye(n))                   # line 2
+    alpha = np.linalg.solve(L.T, np.linalg.solve(L, y))             # line 3
+    mean = Ks @ alpha                                               # line 4
+    v = np.linalg.solve(L, Ks.T)                                    # line 5
+    var = kss - np.sum(v * v, 0)                                    # line 6
+    lml = -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * n * np.log(2 * np.pi)  # line 8
+    return mean, var, lml
+
+
+def _problem(seed, N=25, D=3, M=9):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-2, 2, (N, D))
+    Y = np.stack([np.sin(X).sum(1), np.cos(X[:, 0]) * X[:, 1]], 1) + 0.1 * rng.normal(size=(N, 2))
+    Xs = rng.uniform(-2.5, 2.5, (M, D))
+    return X, Y, Xs
+
+
+# --------------------------------------------------------------------------- exactness
+@pytest.mark.x64
+@pytest.mark.parametrize("kind", ["se", "matern"])
+def test_posterior_and_lml_match_rw_and_sklearn(x64, kind):
+    X, Y, Xs = _problem(0)
+    D = X.shape[1]
+    ls = np.array([[0.7, 1.3, 2.0], [1.1, 0.5, 0.9]])  # per output
+    var = np.array([1.5, 0.8])
+    noise = np.array([0.05, 0.02])
+    cls = gp.SquaredExpARD if kind == "se" else gp.Matern52ARD
+    npk = np_se_ard if kind == "se" else np_matern52
+    kernel = cls(jnp.log(jnp.asarray(ls)), jnp.log(jnp.asarray(var)))
+    params = gp.GPParams(kernel, gp.ZeroMean(), jnp.log(jnp.asarray(noise)))
+    data = gp.data_from_arrays(X, Y, capacity=40)  # 15 padded rows
+    jitter = 1e-10
+    post = jax.jit(gp.condition, static_argnums=2)(params, data, jitter)
+    mean, v = jax.jit(gp.predict)(post, Xs)
+    _, cov = jax.jit(gp.predict, static_argnums=2)(post, Xs, True)
+    lml = jax.jit(gp.log_marginal_likelihood, static_argnums=2)(params, data, jitter)
+    for e in range(2):
+        K = npk(X, X, ls[e], var[e])
+        Ks = npk(Xs, X, ls[e], var[e])
+        m_ref, v_ref, lml_ref = rw_alg21(K, Y[:, e], Ks, np.full(len(Xs), var[e]),
+                                         noise[e] + jitter)
+        np.testing.assert_allclose(mean[:, e], m_ref, rtol=1e-6)
+        np.testing.assert_allclose(v[:, e], v_ref, rtol=1e-6)
+        np.testing.assert_allclose(np.diag(cov[e]), v_ref, rtol=1e-6)
+        np.testing.assert_allclose(lml[e], lml_ref, rtol=1e-6)
+        np.testing.assert_allclose(gp.posterior_log_marginal_likelihood(post)[e], lml_ref,
+                                   rtol=1e-6)
+        sk_base = RBF(ls[e], "fixed") if kind == "se" else Matern(ls[e], "fixed", nu=2.5)
+        sk = GaussianProcessRegressor(SkConstant(var[e], "fixed") * sk_base,
+                                      alpha=noise[e] + jitter, optimizer=None).fit(X, Y[:, e])
+        m_sk, c_sk = sk.predict(Xs, return_cov=True)
+        np.testing.assert_allclose(mean[:, e], m_sk, rtol=1e-6)
+        np.testing.assert_allclose(cov[e], c_sk, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(lml[e], sk.log_marginal_likelihood_value_, rtol=1e-6)
+
+
+def test_sum_and_product_kernels_match_sklearn(x64):
+    X, _, Xs = _problem(1)
+    se = gp.SquaredExpARD.create(3, lengthscale=jnp.array([0.5, 1.0, 2.0]), variance=2.0)
+    ma = gp.Matern52ARD.create(3, lengthscale=jnp.array([1.5, 0.7, 1.0]), variance=0.5)
+    sk_se = SkConstant(2.0) * RBF([0.5, 1.0, 2.0])
+    sk_ma = SkConstant(0.5) * Matern([1.5, 0.7, 1.0], nu=2.5)
+    np.testing.assert_allclose((se + ma)(Xs, X), (sk_se + sk_ma)(Xs, X), rtol=1e-10)
+    np.testing.assert_allclose((se * ma)(Xs, X), (sk_se * sk_ma)(Xs, X), rtol=1e-10)
+    np.testing.assert_allclose((se * ma).diag(X), np.diag((sk_se * sk_ma)(X)), rtol=1e-10)
+    c = gp.ConstantKernel.create(0.3)
+    np.testing.assert_allclose((se + c)(X, X), sk_se(X) + 0.3, rtol=1e-10)
+
+
+def test_lml_gradient_matches_autodiff_through_cholesky(x64):
+    """The hand-written reverse rule (R&W eq. 5.9) equals plain autodiff of Alg. 2.1."""
+    X, Y, _ = _problem(2)
+    kernel = (gp.Matern52ARD.create(3, lengthscale=jnp.array([0.8, 1.2, 0.6]), variance=1.3)
+              + gp.SquaredExpARD.create(3, lengthscale=2.0, variance=0.4))
+    params = gp.init_params(kernel, gp.ConstantMean.create(2, 0.3), 2, noise=0.03)
+    data = gp.data_from_arrays(X, Y, capacity=32)
+
+    def reference(p):
+        out = 0.0
+        for e in range(2):
+            k = jax.tree_util.tree_map(lambda a: a[e], p.kernel)
+            K = k(jnp.asarray(X), jnp.asarray(X)) + (jnp.exp(p.log_noise[e]) + 1e-10) * jnp.eye(25)
+            L = jnp.linalg.cholesky(K)
+            r = jnp.asarray(Y[:, e]) - p.mean.value[e]
+            a = jax.scipy.linalg.cho_solve((L, True), r)
+            out += -0.5 * r @ a - jnp.sum(jnp.log(jnp.diag(L))) - 12.5 * jnp.log(2 * jnp.pi)
+        return out
+
+    ours = jax.jit(jax.grad(lambda p: gp.log_marginal_likelihood(p, data, 1e-10).sum()))(params)
+    ref = jax.jit(jax.grad(reference))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- data set
+def test_padding_never_changes_predictions():
+    X, Y, Xs = _problem(3)
+    params = gp.init_params(gp.SquaredExpARD.create(3), gp.DataMean(), 2, noise=0.1)
+    tight = gp.data_from_arrays(X, Y)
+    padded = gp.data_from_arrays(X, Y, capacity=48)
+    # garbage in the padding rows must not matter either
+    padded = padded.replace(X=padded.X.at[25:].set(1e3), Y=padded.Y.at[25:].set(-7e2))
+    for d in (tight, padded):
+        assert int(d.count) == 25
+    cond_predict = jax.jit(lambda p, d: gp.predict(gp.condition(p, d), Xs))
+    m1, v1 = cond_predict(params, tight)
+    m2, v2 = cond_predict(params, padded)
+    np.testing.assert_allclose(m1, m2, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(v1, v2, rtol=1e-5, atol=1e-6)
+    f = jax.jit(lambda p, d: gp.log_marginal_likelihood(p, d).sum())
+    np.testing.assert_allclose(f(params, tight), f(params, padded), rtol=1e-5)
+    g = jax.jit(jax.grad(lambda p, d: gp.log_marginal_likelihood(p, d).sum()))
+    g1, g2 = g(params, tight), g(params, padded)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_adding_data_never_recompiles():
+    traces = {"add": 0, "add_batch": 0, "append": 0, "predict": 0, "lml": 0}
+
+    def counted(name, fn):
+        def wrapper(*args):
+            traces[name] += 1  # runs only while tracing, i.e. once per compilation
+            return fn(*args)
+        return jax.jit(wrapper)
+
+    add = counted("add", gp.data_add)
+    add_batch = counted("add_batch", gp.data_add_batch)
+    append = counted("append", gp.append)
+    predict = counted("predict", gp.predict)
+    lml = counted("lml", gp.log_marginal_likelihood)
+    rng = np.random.default_rng(4)
+    params = gp.init_params(gp.Matern52ARD.create(2), gp.DataMean(), 1, noise=0.01)
+    data = gp.data_init(16, 2, 1)
+    for i in range(3):
+        data = add(data, jnp.asarray(rng.uniform(size=2), jnp.float32), jnp.ones(1) * i)
+    data = add_batch(data, jnp.asarray(rng.uniform(size=(4, 2)), jnp.float32), jnp.ones((4, 1)))
+    data = add_batch(data, jnp.asarray(rng.uniform(size=(4, 2)), jnp.float32), jnp.ones((4, 1)))
+    post = gp.condition(params, data)
+    Xs = jnp.asarray(rng.uniform(size=(5, 2)), jnp.float32)
+    for i in range(4):
+        post = append(post, jnp.asarray(rng.uniform(size=2), jnp.float32), jnp.ones(1))
+        predict(post, Xs)
+        lml(params, post.data)
+    assert int(post.data.count) == 15
+    assert traces == {"add": 1, "add_batch": 1, "append": 1, "predict": 1, "lml": 1}
+
+
+def test_full_data_set_drops_extra_points():
+    data = gp.data_init(3, 1, 1)
+    data = gp.data_add_batch(data, jnp.arange(5.0)[:, None], jnp.arange(5.0)[:, None],
+                             valid=jnp.array([True, False, True, True, True]))
+    assert int(data.count) == 3
+    np.testing.assert_array_equal(data.X[:, 0], [0.0, 2.0, 3.0])
+    data = gp.data_add(data, jnp.array([9.0]), 9.0)
+    np.testing.assert_array_equal(data.X[:, 0], [0.0, 2.0, 3.0])
+
+
+@pytest.mark.x64
+def test_incremental_append_equals_refit(x64):
+    X, Y, Xs = _problem(5, N=30)
+    params = gp.init_params(gp.Matern52ARD.create(3, lengthscale=0.9), gp.DataMean(), 2,
+                            noise=0.01)
+    condition = jax.jit(gp.condition)
+    post = condition(params, gp.data_from_arrays(X[:12], Y[:12], capacity=40))
+    post = jax.jit(gp.append)(post, X[12], Y[12])
+    post = jax.jit(gp.append_batch)(post, X[13:], Y[13:])
+    ref = condition(params, gp.data_from_arrays(X, Y, capacity=40))
+    np.testing.assert_allclose(post.chol, ref.chol, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(post.chol_inv, ref.chol_inv, rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(post.alpha, ref.alpha, rtol=1e-6, atol=1e-10)
+    m1, v1 = jax.jit(gp.predict)(post, Xs)
+    m2, v2 = jax.jit(gp.predict)(ref, Xs)
+    np.testing.assert_allclose(m1, m2, rtol=1e-6)
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- gradients
+def test_gradients_wrt_inputs_match_closed_form(x64):
+    """d mean / dx = sum_i alpha_i dk(x, x_i)/dx with dk/dx = -k (x - x_i) / l^2 (SE);
+    d var / dx = -2 k*^T K^-1 dk*/dx."""
+    X, Y, Xs = _problem(6)
+    ls = np.array([0.8, 1.1, 1.6])
+    params = gp.init_params(gp.SquaredExpARD.create(3, lengthscale=jnp.asarray(ls),
+                                                    variance=1.2), gp.ZeroMean(), 1, noise=0.05)
+    post = jax.jit(gp.condition)(params, gp.data_from_arrays(X, Y[:, :1]))
+    x = Xs[0]
+    gm = jax.jit(jax.grad(lambda z: gp.predict_one(post, z)[0][0]))(jnp.asarray(x))
+    gv = jax.jit(jax.grad(lambda z: gp.predict_one(post, z)[1][0]))(jnp.asarray(x))
+    K = np_se_ard(X, X, ls, 1.2) + (0.05 + gp.default_jitter(jnp.float64)) * np.eye(25)
+    ks = np_se_ard(x[None], X, ls, 1.2)[0]
+    dks = -ks[:, None] * (x[None] - X) / ls ** 2  # [N, D]
+    alpha = np.linalg.solve(K, Y[:, 0])
+    np.testing.assert_allclose(gm, dks.T @ alpha, rtol=1e-7)
+    np.testing.assert_allclose(gv, -2 * dks.T @ np.linalg.solve(K, ks), rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- fitting
+@pytest.mark.x64
+def test_fit_reaches_sklearn_log_marginal_likelihood(x64, allow_key_reuse):
+    rng = np.random.default_rng(7)
+    X = rng.uniform(-3, 3, (40, 3))
+    y = np.sin(X[:, 0]) * np.cos(0.5 * X[:, 1]) + 0.2 * X[:, 2] + 0.05 * rng.normal(size=40)
+    sk = GaussianProcessRegressor(SkConstant(1.0) * RBF(np.ones(3)) + WhiteKernel(0.1),
+                                  n_restarts_optimizer=4, random_state=0).fit(X, y)
+    params = gp.init_params(gp.SquaredExpARD.create(3), gp.ZeroMean(), 1, noise=0.1)
+    data = gp.data_from_arrays(X, y, capacity=48)
+    fitted, info = jax.jit(gp.fit, static_argnums=3)(jax.random.key(0), params, data,
+                                                      gp.FitConfig(restarts=5))
+    lml = float(gp.log_marginal_likelihood(fitted, data)[0])
+    np.testing.assert_allclose(lml, float(info.lml[0]), rtol=1e-9)
+    assert lml >= sk.log_marginal_likelihood_value_ - 1e-6, (lml, sk.log_marginal_likelihood_value_)
+
+
+def test_fit_multi_output_matches_independent_fits(x64):
+    """E outputs fitted in one vmapped call = each output fitted alone (both converged)."""
+    rng = np.random.default_rng(8)
+    X = rng.uniform(-2, 2, (40, 3))
+    Y = np.stack([np.sin(2 * X[:, 0]), X[:, 1] * X[:, 2]], 1)
+    Y = Y + 0.05 * rng.normal(size=Y.shape)
+    params = gp.init_params(gp.SquaredExpARD.create(3), gp.ConstantMean.create(2), 2, noise=0.1)
+    data = gp.data_from_arrays(X, Y, capacity=48)
+    config = gp.FitConfig(restarts=1, max_steps=300, tol=1e-7)
+    fit = jax.jit(gp.fit, static_argnums=3)
+    joint, info = fit(jax.random.key(1), params, data, config)
+    assert np.all(info.lml > gp.log_marginal_likelihood(params, data) + 1.0)
+    for e in range(2):
+        p_e = gp.init_params(gp.SquaredExpARD.create(3), gp.ConstantMean.create(1), 1, noise=0.1)
+        alone, info_e = fit(jax.random.key(1), p_e, gp.data_from_arrays(X, Y[:, e:e + 1], 48),
+                            config)
+        np.testing.assert_allclose(info.lml[e], info_e.lml[0], rtol=1e-6)
+        np.testing.assert_allclose(joint.kernel.log_lengthscale[e],
+                                   alone.kernel.log_lengthscale[0], atol=1e-3)
+        np.testing.assert_allclose(joint.mean.value[e], alone.mean.value[0], atol=1e-3)
+
+
+def test_fit_float32_stays_finite_on_a_near_noiseless_function():
+    """float32: the optimum wants a noise far below what a float32 Cholesky can take; the
+    relative noise floor and the jitter retry keep every start finite."""
+    rng = np.random.default_rng(10)
+    X = rng.uniform(0, 1, (120, 6)).astype(np.float32)
+    y = np.sin(3 * X).sum(1).astype(np.float32)  # no noise at all
+    params = gp.init_params(gp.Matern52ARD.create(6), gp.DataMean(), 1, noise=1e-2)
+    fitted, info = jax.jit(gp.fit, static_argnums=3)(
+        jax.random.key(3), params, gp.data_from_arrays(X, y), gp.FitConfig(restarts=2))
+    assert np.all(np.isfinite(info.objective)) and np.all(np.isfinite(info.lml))
+    assert info.lml[0] > gp.log_marginal_likelihood(params, gp.data_from_arrays(X, y))[0] + 50
+
+
+def test_parametric_mean_is_fitted_jointly():
+    """GP-MI style: y_e = phi_0 sin(phi_1 x) + e-dependent offset; phi shared by outputs."""
+    rng = np.random.default_rng(9)
+    X = rng.uniform(-3, 3, (50, 1)).astype(np.float32)
+    phi_true = np.array([1.7, 1.3], np.float32)
+    base = phi_true[0] * np.sin(phi_true[1] * X[:, 0])
+    Y = np.stack([base, base + 0.3 * X[:, 0]], 1) + 0.02 * rng.normal(size=(50, 2))
+
+    def fn(x, phi):
+        return jnp.full((2,), phi[0] * jnp.sin(phi[1] * x[0]))
+
+    mean = gp.ParametricMean(jnp.array([1.0, 1.0]), fn)
+    params = gp.init_params(gp.SquaredExpARD.create(1, lengthscale=3.0, variance=0.1), mean, 2,
+                            noise=0.01)
+    data = gp.data_from_arrays(X, Y.astype(np.float32))
+    fitted, info = jax.jit(gp.fit, static_argnums=3)(jax.random.key(2), params, data,
+                                                      gp.FitConfig(restarts=3, restart_scale=0.5))
+    np.testing.assert_allclose(fitted.mean.phi, phi_true, rtol=0.05)
+    assert info.lml.sum() > gp.log_marginal_likelihood(params, data).sum()
+
+
+def test_function_mean_predicts_prior_far_from_data():
+    fn = lambda x: jnp.sin(x[0]) + x[1]  # noqa: E731
+    params = gp.init_params(gp.Matern52ARD.create(2, lengthscale=0.3), gp.FunctionMean(fn), 1,
+                            noise=1e-4)
+    X = jnp.array([[0.0, 0.0], [0.2, 0.1]])
+    post = jax.jit(gp.condition)(params, gp.data_from_arrays(X, jnp.array([1.0, 2.0])))
+    far = jnp.array([[4.0, -3.0]])
+    predict = jax.jit(gp.predict)
+    np.testing.assert_allclose(predict(post, far)[0][0, 0], np.sin(4.0) - 3.0, rtol=1e-4)
+    np.testing.assert_allclose(predict(post, X)[0][:, 0], [1.0, 2.0], atol=1e-2)
+
+
+def test_pilco_penalty_hand_computed():
+    """l = e (log 1), std_x = 1: ((1 - 0)/log 100)^2; s_f = 1, s_n = e^-1: (1/log 500)^2."""
+    params = gp.init_params(gp.SquaredExpARD.create(1, lengthscale=np.e, variance=1.0), None, 1,
+                            noise=np.exp(-2.0))
+    val = gp.pilco_penalty(params, jnp.ones(1), power=2.0)
+    np.testing.assert_allclose(val, 1 / np.log(100) ** 2 + 1 / np.log(500) ** 2, rtol=1e-5)
