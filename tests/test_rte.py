@@ -128,9 +128,15 @@ def test_gp_correction_is_seed_equation_8():
 
 
 @pytest.fixture(scope="module")
-def small_run():
-    rep = rte.diffdrive_repertoire(jax.random.key(0), iterations=12, batch_size=128,
-                                   backend="kinematic")
+def repertoire():
+    """MAP-Elites on the kinematic model (exact from the origin, where nothing is in reach)."""
+    return rte.diffdrive_repertoire(jax.random.key(0), iterations=12, batch_size=128,
+                                    backend="kinematic")
+
+
+@pytest.fixture(scope="module")
+def small_run(repertoire):
+    rep = repertoire
     world = rte.diffdrive_world()
     execute = rte.diffdrive_executor(dd.wheel_gains("left_half"), "kinematic")
     cfg = rte.RTEConfig(num_goals=3, max_actions_per_goal=20,
@@ -153,6 +159,23 @@ def small_run():
     return rep, world, execute, cfg, states, go, traces
 
 
+def test_repertoire_covers_the_reachable_outcomes(repertoire):
+    """MAP-Elites filled the cells of the (dx, dy, dtheta) grid that the robot can reach:
+    every outcome of a dense sweep of commands lies within one cell of an elite."""
+    low, high = dd.descriptor_bounds()
+    assert repertoire.size > 120
+    w = np.linspace(-1, 1, 21)
+    g = np.stack(np.meshgrid(w, w, indexing="ij"), -1).reshape(-1, 2)
+    _, desc, _ = dd.evaluate(g, backend="kinematic")
+    sweep = (np.asarray(desc) - low) / (high - low)
+    cell = 1.0 / np.array([16, 8, 12])
+    d = np.abs(sweep[:, None] - np.asarray(repertoire.descriptors)[None]) / cell
+    assert np.all(d.max(-1).min(-1) <= 1.5)
+    # Elites are the commands they came from: descriptors are the outcomes they store.
+    _, again, _ = dd.evaluate(repertoire.genotypes, backend="kinematic")
+    np.testing.assert_allclose(np.asarray(again), np.asarray(repertoire.outcomes), atol=1e-5)
+
+
 def test_rte_learns_the_damage_and_beats_no_learning(small_run):
     rep, world, execute, cfg, states, go, traces = small_run
     rte_s, none_s, greedy_s = (jax.tree.map(lambda x: x[m], states) for m in range(3))
@@ -168,11 +191,9 @@ def test_rte_learns_the_damage_and_beats_no_learning(small_run):
     truth = rte.to_gp_targets(jnp.asarray(truth), cfg.outcome_scale)
     prior = rte.to_gp_targets(rep.outcomes, cfg.outcome_scale)
     err0 = float(jnp.mean(jnp.abs(prior - truth)[:, :2]))
-    for b in range(3):
-        model = jax.tree.map(lambda x: x[b], rte_s.gp)
-        mean, _ = rte.predict_repertoire(model, rep)
-        err = float(jnp.mean(jnp.abs(mean - truth)[:, :2]))
-        assert err < 0.5 * err0
+    means = jax.jit(jax.vmap(lambda model: rte.predict_repertoire(model, rep)[0]))(rte_s.gp)
+    err = np.asarray(jnp.mean(jnp.abs(means - truth[None])[..., :2], axis=(1, 2)))
+    assert np.all(err < 0.5 * err0), (err, err0)
     # No learning leaves the GP empty; RTE adds one observation per executed action.
     assert np.all(np.asarray(none_s.gp.post.data.count) == 0)
     np.testing.assert_array_equal(np.asarray(rte_s.gp.post.data.count),
@@ -189,11 +210,10 @@ def test_whole_run_compiles_once(small_run):
     assert len(traces) == 1 and go._cache_size() == 1
 
 
-def test_planner_avoids_collisions_and_reaches_an_adjacent_goal():
+def test_planner_avoids_collisions_and_reaches_an_adjacent_goal(repertoire):
     """One plan on the exact model: from a pose facing a wall 0.2 m ahead, with a goal
     behind the robot, MCTS picks a collision-free action that ends at the goal."""
-    rep = rte.diffdrive_repertoire(jax.random.key(0), iterations=12, batch_size=128,
-                                   backend="kinematic")
+    rep = repertoire
     world = rte.diffdrive_world()
     cfg = rte.RTEConfig()
     pose = jnp.array([1.65, -0.2, 0.0])                 # east wall at x = 2, robot r = 0.15

@@ -128,9 +128,11 @@ class RTEConfig:
       normalised descriptor; targets dx/scale, dy/scale, cos, sin) and observation-noise
       variance (reference: 0.5, 0.5, 0.01; here 0.3, 0.2, 0.01).
     outcome_scale: [m] dx, dy are divided by it in the GP (the action's reach).
-    outcome_noise: factor on the GP std when MCTS samples outcomes (reference: 1; 0 plans
-      on the GP mean; 0.25 here: with 1, the -1000 collision penalty makes plans near
-      walls so cautious that goals by walls time out).
+    outcome_noise: factor on the GP std when MCTS samples outcomes (reference: 1). Default
+      0: plan on the GP mean (eq. 8). Measured on the damaged diffdrive (kinematic, 16
+      replicates x 5 goals, cap 25): noise 0 -> 100% of goals, median 9 actions; 0.25 ->
+      92% (50 replicates, MJX); 1 -> about 88%: with sampled outcomes the -1000 collision
+      penalty makes the plans so cautious that goals time out.
     gp_capacity: C, observations kept (later ones are dropped).
     num_goals, max_actions_per_goal: K goals in sequence; a goal is failed after this
       many actions.
@@ -148,7 +150,7 @@ class RTEConfig:
     signal_variance: float = static_field(default=0.2)
     noise: float = static_field(default=0.01)
     outcome_scale: float = static_field(default=0.5)
-    outcome_noise: float = static_field(default=0.25)
+    outcome_noise: float = static_field(default=0.0)
     gp_capacity: int = static_field(default=64)
     num_goals: int = static_field(default=5)
     max_actions_per_goal: int = static_field(default=25)
