@@ -260,3 +260,30 @@ def test_fixed_size_search_compiles_once():
         assert int(a) == int(jnp.argmax(means))
     assert len(traces) == 1
     assert plan._cache_size() == 1
+
+
+def test_leaf_value_bootstraps_truncated_rollouts():
+    """With no rollout and the exact optimal value V*(s) as ``leaf_value``, a one-level tree
+    (max_depth 1) gives each root action Q = E[r + gamma V*(s')], the value-iteration Q."""
+    p, gamma = 0.95, 0.9
+    V = np.zeros(_LEN + 2)
+    for _ in range(40):                             # value iteration to convergence
+        V = np.array([(_chain_values_from(s, V, p, gamma)).max() if s < _LEN else 0.0
+                      for s in range(_LEN + 2)])
+    Vj = jnp.asarray(V, jnp.float32)
+    prob = _chain_problem(p)._replace(leaf_value=lambda s: Vj[s])
+    cfg = MCTSConfig(num_simulations=400, max_actions=2, max_outcomes=16, max_depth=1,
+                     rollout_depth=0, c=30.0)
+    st = root_stats(jax.jit(lambda k: search(k, jnp.int32(0), prob, cfg))(jax.random.key(0)))
+    q = _chain_values(p, gamma)
+    order = np.asarray(st.action)
+    np.testing.assert_allclose(np.asarray(st.value)[np.argsort(order)], q, rtol=0.1)
+    assert int(st.action[best_child(st, "value")]) == int(np.argmax(q))
+
+
+def _chain_values_from(s, V, p, gamma):
+    step, jump = min(s + 1, _LEN), min(s + 3, _LEN)
+    r = lambda t: _GOAL_R if t == _LEN else 0.0
+    v = lambda t: 0.0 if t >= _LEN else V[t]
+    return np.array([r(step) + gamma * v(step),
+                     p * (r(jump) + gamma * v(jump)) + (1 - p) * _TRAP_R])

@@ -20,7 +20,7 @@ def add_arguments(p):
     p.add_argument("--robot", choices=ROBOTS, default="diffdrive")
     p.add_argument("--damage", default=None,
                    help="diffdrive: none|left_half|right_half (default left_half); "
-                        "hexapod: none|remove_leg_<i> (default remove_leg_0)")
+                        "hexapod: none|leg-K|short-K|... (default leg-0)")
     p.add_argument("--goals", type=int, default=5, help="goals in sequence per replicate")
     p.add_argument("--replicates", type=int, default=50)
     p.add_argument("--simulations", type=int, default=200, help="MCTS iterations per action")
@@ -59,7 +59,7 @@ def _setup(args):
         execute = rte.diffdrive_executor(diffdrive.wheel_gains(damage), args.backend)
         config = rte.RTEConfig()
         return damage, rep, world, execute, config
-    damage = args.damage or "remove_leg_0"
+    damage = args.damage or "leg-0"
     rep, world, execute, config = rte.hexapod_setup(damage, args.repertoire)
     return damage, rep, world, execute, config
 

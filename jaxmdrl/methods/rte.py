@@ -649,6 +649,67 @@ def diffdrive_executor(gains: jax.Array, backend: str = "mjx") -> Executor:
     return execute_kin
 
 
+# Hexapod arena: virtual obstacles (the planner's map and the collision check; the MJX
+# floor is flat), 0.5-m occupancy cells and goals within cell/2 as in the reference.
+HEXAPOD_BOXES = ((3.05, 0.0, 0.05, 3.1), (-3.05, 0.0, 0.05, 3.1), (0.0, 3.05, 3.1, 0.05),
+                 (0.0, -3.05, 3.1, 0.05), (1.2, 1.0, 0.4, 0.5), (-1.4, -1.0, 0.6, 0.3),
+                 (-1.0, 1.6, 0.3, 0.4), (1.3, -1.5, 0.4, 0.3))
+
+
+def hexapod_world(goal_radius: float = 0.25, cell: float = 0.2) -> World:
+    """A 6 x 6 m arena with four virtual box obstacles; robot radius 0.25 m."""
+    return make_world(np.asarray(HEXAPOD_BOXES), (-3.0, -3.0), (3.0, 3.0), 0.25, goal_radius,
+                      cell)
+
+
+def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
+                  episode_s: float = 3.0):
+    """(repertoire, world, execute, config) of RTE on the hexapod (3-s actions).
+
+    The repertoire is an x-y archive written by ``jaxmdrl map-elites --task hexapod-xy``
+    (60 x 60 grid over [-1.5, 1.5] m); each elite is re-evaluated once on the intact robot
+    for its full outcome (dx, dy, yaw). The real robot is ``envs.hexapod.evaluate_fn``
+    with the damage (e.g. ``leg-0``); an executed gait's outcome is composed with the
+    pose, and a collision is the arc of the move crossing a virtual obstacle.
+    """
+    from jaxmdrl import qd
+    from jaxmdrl.envs import hexapod
+
+    check(archive_path is not None,
+          "--repertoire is required for the hexapod: make one with "
+          "`jaxmdrl map-elites --task hexapod-xy --evals N --out map.npz`")
+    state, meta, _ = qd.load_archive(archive_path)
+    tess = state.archive.tessellation
+    low, high = np.asarray(tess.low, np.float32), np.asarray(tess.high, np.float32)
+    low = np.broadcast_to(low, (2,)); high = np.broadcast_to(high, (2,))
+    filled = np.asarray(state.archive.filled)
+    o = hexapod.evaluate_outcome(np.asarray(state.archive.genotypes)[filled], None,
+                                 backend=backend, episode_s=episode_s)
+    ok = np.asarray(o.valid)
+    outcomes = np.zeros((filled.shape[0], 3), np.float32)
+    outcomes[np.flatnonzero(filled)] = np.concatenate(
+        [np.asarray(o.xy), np.asarray(o.yaw)[:, None]], -1)
+    keep = filled.copy()
+    keep[np.flatnonzero(filled)[~ok]] = False
+    archive = state.archive.replace(fitness=jnp.where(jnp.asarray(keep), state.archive.fitness,
+                                                      -jnp.inf))
+    rep = repertoire_from_archive(archive, low, high, outcomes)
+    world = hexapod_world()
+    dmg = hexapod.damage_from_name(damage)
+    fn = hexapod.evaluate_fn(hexapod.HexapodConfig(episode_s=episode_s), backend=backend)
+
+    def execute(key, pose, genotype):
+        out = fn(genotype[None], dmg)
+        rel = jnp.concatenate([out.xy[0], out.yaw[:1]])
+        rel = jnp.where(out.valid[0], rel, jnp.zeros(3))
+        return compose(pose, rel), ~move_free(world, pose, rel) | ~out.valid[0]
+
+    reach = float(np.percentile(np.linalg.norm(np.asarray(rep.outcomes)[:, :2], axis=1), 95))
+    config = RTEConfig(outcome_scale=reach, lengthscale=0.05, gp_capacity=64,
+                       goal_distance=(1.0, 2.5))
+    return rep, world, execute, config
+
+
 __all__ = [
     "METHODS", "RTE", "NO_LEARNING", "GREEDY", "Repertoire", "repertoire_from_archive",
     "World", "make_world", "RTEConfig", "RTEState", "RTEModel", "PlanModel", "Executor",
@@ -656,5 +717,5 @@ __all__ = [
     "sample_goals", "compose", "relative", "to_gp_targets", "from_gp_targets", "gp_params",
     "gp_init", "gp_update", "predict_repertoire", "greedy_action", "planning_problem", "plan", "init",
     "rte_step", "run_chunk", "run", "summarize", "diffdrive_world", "diffdrive_repertoire",
-    "diffdrive_executor",
+    "diffdrive_executor", "hexapod_world", "hexapod_setup", "HEXAPOD_BOXES",
 ]
