@@ -176,9 +176,9 @@ def test_positive_transfer_at_ci_size():
     from jaxmdrl.commands.pgella import ci_experiment
 
     res, summary = ci_experiment(jax.random.key(0))
-    assert summary["p_values"]["0"] < 0.05
+    assert summary["p_values"]["0"] < 0.05 and summary["p_values"]["20"] < 0.05
     curve_pg, curve_ella = np.asarray(summary["pg_curve"]), np.asarray(summary["pgella_curve"])
-    assert curve_ella[0] > curve_pg[0]
+    assert np.all(curve_ella >= curve_pg) and summary["never_below"]
     assert summary["reconstruction_error"] < 0.05
     # a robot never seen before starts far better from the basis than from theta0
     assert summary["jumpstart_new_task"] > 0.1

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-import pytest
 
 from jaxmdrl.envs import unicycle as U
 from jaxmdrl.envs import wheeled as W

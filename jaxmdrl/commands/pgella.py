@@ -58,7 +58,7 @@ def make_model(name: str):
 
 
 def experiment_config(robots: int = 20, pg_iters: int = 20, more_iters: int = 80, k: int = 8,
-                      mu: float = 1e-3, lam: float = 1e-8, step_size: float = 0.03,
+                      mu: float = 1e-3, lam: float = 1e-8, step_size: float = 0.02,
                       perturbation: float = 0.05, action_noise: float = 1e-3,
                       rollouts: int = 15, hessian: str = "identity", revisit_pass: bool = True,
                       warm_iters: int = 5):
@@ -130,41 +130,46 @@ def ci_experiment(key):
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--robots", type=int, default=20, help="robots (tasks) per trial (seed: 20)")
-    parser.add_argument("--trials", type=int, default=6, help="independent trials (seed: 6)")
-    parser.add_argument("--model", default="unicycle", help="unicycle (kinematic) or diffdrive (MJX)")
-    parser.add_argument("--json", default=None, help="write the CONTRACTS.md summary here")
-    parser.add_argument("--fig-dir", default=None, help="folder for the two figures "
-                        "(default: the JSON's folder, else the current one)")
-    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--pg-iters", type=int, default=20, help="FD iterations for alpha (seed: 20)")
-    parser.add_argument("--more-iters", type=int, default=80, help="FD iterations after transfer (seed: 80)")
-    parser.add_argument("--k", type=int, default=8, help="columns of the basis L (seed: 8)")
-    parser.add_argument("--mu", type=float, default=1e-3, help="Lasso sparsity weight (seed: 1e-3)")
-    parser.add_argument("--lam", type=float, default=1e-8, help="ridge on L (seed: 1e-8)")
-    parser.add_argument("--step-size", type=float, default=0.03, help="FD learning rate")
-    parser.add_argument("--perturbation", type=float, default=0.05, help="FD perturbation std")
-    parser.add_argument("--action-noise", type=float, default=1e-3, help="policy noise sigma (seed: 1e-3)")
-    parser.add_argument("--rollouts", type=int, default=15, help="rollouts per FD iteration (seed: 15)")
-    parser.add_argument("--hessian", default="identity", help="identity (seed) or pg")
-    parser.add_argument("--no-revisit-pass", action="store_true",
-                        help="a revisited task is only re-encoded (no base-learner pass)")
-    parser.add_argument("--npz", default=None, help="also save the per-robot curves, policies "
-                        "and bases of every trial to this .npz")
-    parser.add_argument("--no-progress", action="store_true")
+    a = parser.add_argument
+    a("--robots", type=int, default=20, help="robots (tasks) per trial (seed: 20)")
+    a("--trials", type=int, default=6, help="independent trials (seed: 6)")
+    a("--model", default="unicycle", help="unicycle (kinematic) or diffdrive (MJX)")
+    a("--json", default=None, help="write the CONTRACTS.md summary here")
+    a("--fig-dir", default=None,
+      help="folder for the two figures (default: the JSON's folder, else the current one)")
+    a("--no-figures", action="store_true", help="skip the figures")
+    a("--seed", type=int, default=0)
+    a("--pg-iters", type=int, default=20, help="FD iterations for alpha (seed: 20)")
+    a("--more-iters", type=int, default=80, help="FD iterations after transfer (seed: 80)")
+    a("--k", type=int, default=8, help="columns of the basis L (seed: 8)")
+    a("--mu", type=float, default=1e-3, help="Lasso sparsity weight (seed: 1e-3)")
+    a("--lam", type=float, default=1e-8, help="ridge on L (seed: 1e-8)")
+    a("--step-size", type=float, default=0.02, help="FD learning rate")
+    a("--perturbation", type=float, default=0.05, help="FD perturbation std")
+    a("--action-noise", type=float, default=1e-3, help="policy noise sigma (seed: 1e-3)")
+    a("--rollouts", type=int, default=15, help="rollouts per FD iteration (seed: 15)")
+    a("--hessian", default="identity", help="identity (seed) or pg")
+    a("--no-revisit-pass", action="store_true",
+      help="a revisited task is only re-encoded (no base-learner pass)")
+    a("--npz", default=None,
+      help="also save the per-robot curves, policies and bases of every trial to this .npz")
+    a("--no-progress", action="store_true")
 
 
 def _validate(args) -> None:
-    check(args.model in MODELS, f"unknown --model {args.model!r}; choose one of {', '.join(MODELS)}")
-    check(args.hessian in ("identity", "pg"), f"--hessian must be identity or pg, not {args.hessian!r}")
+    check(args.model in MODELS,
+          f"unknown --model {args.model!r}; choose one of {', '.join(MODELS)}")
+    check(args.hessian in ("identity", "pg"),
+          f"--hessian must be identity or pg, not {args.hessian!r}")
     check(args.robots >= 2, "--robots must be at least 2 (the paired test needs pairs)")
     check(args.trials >= 1, "--trials must be at least 1")
     check(args.pg_iters >= 1 and args.more_iters >= 1, "--pg-iters and --more-iters must be >= 1")
     check(1 <= args.k <= 64, "--k must be between 1 and 64")
-    check(args.rollouts - 1 >= 8, "--rollouts must be >= 9 (one reference + at least D = 8 perturbations)")
+    check(args.rollouts - 1 >= 8,
+          "--rollouts must be >= 9 (one reference + at least D = 8 perturbations)")
     check(args.mu >= 0 and args.lam >= 0, "--mu and --lam must be >= 0")
-    check(args.step_size > 0 and args.perturbation > 0, "--step-size and --perturbation must be > 0")
+    check(args.step_size > 0 and args.perturbation > 0,
+          "--step-size and --perturbation must be > 0")
     check(args.action_noise > 0, "--action-noise must be > 0 (the policy is Gaussian)")
 
 

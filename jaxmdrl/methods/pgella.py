@@ -37,7 +37,7 @@ of issue 7):
   seed's settings k = 8 = D (the basis spans the whole policy space) leave the basis itself
   nothing to pool, and the transfer measured against the budget-matched PG is nil.
 - The learning rate. The seed's delta = 1e-6 moves theta by ~1e-5 in 100 iterations for
-  returns in metres (flat curves); the FD step is 0.03 with perturbations of std 0.05, and
+  returns in metres (flat curves); the FD step is 0.02 with perturbations of std 0.05, and
   sigma = 0.001 is the Gaussian policy (action) noise of every rollout.
 - The continuations from the PG and the PG-ELLA policy of a robot share their random numbers
   (perturbations and action noise): a paired design that removes the FD noise common to both.
@@ -134,7 +134,8 @@ def pgella_init(key: jax.Array, cfg: PGELLAConfig, dtype=jnp.float32) -> PGELLAS
 
 
 def task_contribution(s: jax.Array, alpha: jax.Array, gamma: jax.Array):
-    """One task's terms ((s s^T) kron Gamma (kD, kD), vec(Gamma alpha s^T) = s kron Gamma alpha (kD,))."""
+    """One task's terms of A and b: ((s s^T) kron Gamma (kD, kD),
+    vec(Gamma alpha s^T) = s kron (Gamma alpha) (kD,))."""
     return jnp.kron(jnp.outer(s, s), gamma), jnp.kron(s, gamma @ alpha)
 
 
@@ -267,7 +268,7 @@ class ExperimentConfig:
     n_robots: int = static_field(default=20)
     pg_iters: int = static_field(default=20)
     more_iters: int = static_field(default=80)
-    fd: _pg.FDConfig = _pg.FDConfig(n_rollouts=15, perturbation=0.05, step_size=0.03)
+    fd: _pg.FDConfig = _pg.FDConfig(n_rollouts=15, perturbation=0.05, step_size=0.02)
     action_noise: float = 1e-3
     ella: PGELLAConfig = PGELLAConfig(dim=8, k=8, capacity=20)
     hessian: str = static_field(default="identity")
@@ -380,7 +381,8 @@ def make_experiment(sample_tasks: Callable, rollout: Callable, theta0: jax.Array
                                 jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks),
                                 jnp.concatenate([alpha0, theta_ella]), n_more)
         pg_long, ella_curve = curves[:n], curves[n:, :cfg.more_iters]
-        shift = jnp.minimum(revisits, cfg.match_extra) if cfg.revisit_pass else jnp.zeros_like(revisits)
+        shift = (jnp.minimum(revisits, cfg.match_extra) if cfg.revisit_pass
+                 else jnp.zeros_like(revisits))
         idx = shift[:, None] + jnp.arange(cfg.more_iters)[None]
         pg_matched = jnp.take_along_axis(pg_long, idx, axis=1)
         # 5. new robots: warm start in span(L) vs PG from scratch
