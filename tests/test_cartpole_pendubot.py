@@ -116,7 +116,6 @@ def test_solved_criterion():
     assert not bool(cp.solved(jnp.asarray(r)))
 
 
-@pytest.mark.x64
 def test_analytic_gradient_wrt_phi_matches_finite_differences(x64):
     pb = Pendubot(backend="analytic")
     s = jnp.array([2.5, 0.3, 1.0, -2.0])

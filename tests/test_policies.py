@@ -21,7 +21,6 @@ def _np_nn(params, x, i, h, a, af, umax, lim):
     return umax * np.tanh(af * (w2 @ np.tanh(af * (w1 @ z + b1)) + b2))
 
 
-@pytest.mark.x64
 def test_nn_policy_matches_numpy_and_is_bounded():
     pol = NNPolicy(input_dim=5, action_dim=1, hidden=10, max_u=(10.0,), input_limits=LIMITS,
                    af=1.0)
