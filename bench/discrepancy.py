@@ -70,7 +70,11 @@ CASES = {
         [("gravity_offset", "joint:elbow", 0.1)],
         [("armature", "joint:elbow", 0.01), ("actuator_gain", "actuator:torque", 0.75)],
     ]},
-    "hexapod": {"dt": 0.03, "cases": [
+    # contact-rich and 24 dofs: smaller data and search (compiling its MJX replay with
+    # contacts takes minutes on a CPU; on a GPU use the defaults)
+    "hexapod": {"dt": 0.03, "N": 10, "config": dict(max_train_segments=128, max_held_segments=64,
+                                                    max_candidates=24, top_m=2, max_effects=2),
+                "cases": [
         [],
         [("body_mass", "body:torso", 1.6)],
         [("actuator_gain", "actuator:knee0", 0.5)],
@@ -141,15 +145,17 @@ def main():
         first = True
         for i in idx:
             effects = spec["cases"][i]
-            data = synth(name, effects, spec["dt"], args.trajectories, args.steps, seed=1 + i)
+            data = synth(name, effects, spec["dt"], spec.get("N", args.trajectories), args.steps,
+                         seed=1 + i)
             meas = dc.validate(data, m)
+            cfg = dc.DiscrepancyConfig(**spec.get("config", {}))
             t0, c0 = time.perf_counter(), time.process_time()
-            res = dc.analyse(m, meas)
+            res = dc.analyse(m, meas, cfg)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             compile_s = None
             if first:  # repeat the first case: the difference is the compile time
                 t1 = time.perf_counter()
-                res = dc.analyse(m, meas)
+                res = dc.analyse(m, meas, cfg)
                 rerun = time.perf_counter() - t1
                 compile_s, wall = max(wall - rerun, 0.0), rerun
                 first = False

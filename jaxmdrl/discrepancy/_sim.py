@@ -256,7 +256,9 @@ class Simulator:
                     # acceleration is the last step's minus its friction
                     a0 = d.qacc - d.qfrc_applied / mdiag
                     vfree = d.qvel + h * a0
-                    frc = -jnp.clip(mdiag * vfree / h, -fric, fric)
+                    # sign * min(|.|, F): d/dF = -sign(vfree) while sliding, also at F = 0
+                    stop = mdiag * vfree / h
+                    frc = -jnp.sign(stop) * jnp.minimum(jnp.abs(stop), fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
                 return mjx.step(mm, d), None
 

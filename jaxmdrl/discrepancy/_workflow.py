@@ -305,7 +305,9 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
         per_dof[names[d]] = {"before": float(np.sqrt(np.mean(rb ** 2))),
                              "after": float(np.sqrt(np.mean(ra ** 2))),
                              "qvel_before": float(np.sqrt(np.mean(vb ** 2))),
-                             "qvel_after": float(np.sqrt(np.mean(va ** 2)))}
+                             "qvel_after": float(np.sqrt(np.mean(va ** 2))),
+                             "one_step_qvel_before": float(np.sqrt(np.mean(vb[:, 0] ** 2))),
+                             "one_step_qvel_after": float(np.sqrt(np.mean(va[:, 0] ** 2)))}
     report: dict[str, Any] = {
         "verdict": verdict,
         "effects": effects_out,
@@ -317,8 +319,9 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
         "gap_closed_fraction": closed if verdict == "explained" else 0.0,
         "gap_definition": ("RMS over held-out segments, steps 1..H and all position (tangent) and "
                            "velocity channels, of (simulated - measured) / channel scale; "
-                           "per_dof before/after: RMS position error in the joint's unit "
-                           "(m or rad), qvel_*: velocity error"),
+                           "per_dof before/after: RMS H-step position error in the joint's unit "
+                           "(m or rad), qvel_*: velocity error (m/s or rad/s), one_step_qvel_*: "
+                           "velocity error after one sample"),
         "horizon_samples": H, "dt": meas.dt,
         "train_trajectories": train.tolist(), "heldout_trajectories": held.tolist(),
         "residual_predictability_r2": {"before": r2_before, "after": r2_after},
