@@ -42,7 +42,8 @@ class BOConfig:
     num_init: int = static_field(default=10)
     stop_ratio: float | None = static_field(default=None)
     hp_period: int = static_field(default=0)
-    fit: FitConfig = static_field(default=FitConfig(restarts=2, max_steps=50))
+    fit: FitConfig = static_field(default=FitConfig(restarts=3, max_steps=50,
+                                                    lengthscale_bounds=(1e-2, 1e2)))
     num_samples: int = static_field(default=1000)
     num_starts: int = static_field(default=8)
     steps: int = static_field(default=30)
@@ -52,11 +53,13 @@ class BOConfig:
 
 @dataclass
 class BOState:
-    """``post``: GP posterior on the trials so far; ``best_x [D]``, ``best_y []``,
+    """``post``: GP posterior on the trials so far; ``params0``: the initial GP parameters
+    (restarts of every refit are drawn around them); ``best_x [D]``, ``best_y []``,
     ``best_index []`` (candidate index, -1 in a box); ``num_trials []`` int32;
     ``max_mean []``: largest posterior mean found (stopping rule); ``done []`` bool."""
 
     post: GPPosterior
+    params0: GPParams
     best_x: jnp.ndarray
     best_y: jnp.ndarray
     best_index: jnp.ndarray
@@ -70,7 +73,7 @@ def bo_init(params: GPParams, space, config: BOConfig) -> BOState:
     dtype = space.lower.dtype if isinstance(space, Box) else space.points.dtype
     data = data_init(config.max_trials, space.dim, params.num_outputs, dtype)
     post = condition(params, data)
-    return BOState(post, jnp.zeros(space.dim, dtype), jnp.asarray(-jnp.inf, dtype),
+    return BOState(post, params, jnp.zeros(space.dim, dtype), jnp.asarray(-jnp.inf, dtype),
                    jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
                    jnp.asarray(jnp.inf, dtype), jnp.asarray(config.max_trials <= 0))
 
@@ -136,7 +139,7 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
             refit = (t >= config.num_init) & ((t - config.num_init) % config.hp_period == 0)
 
         def do_fit(p):
-            params, _ = fit(key_fit, p.params, p.data, config.fit, p.jitter)
+            params, _ = fit(key_fit, state.params0, p.data, config.fit, p.jitter, warm=p.params)
             return condition(params, p.data, p.jitter)
 
         post = jax.lax.cond(refit, do_fit, lambda p: p, post)
@@ -151,7 +154,7 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
         done = done | ((t >= max(config.num_init, 1)) & (best_y >= config.stop_ratio * max_mean))
     else:
         max_mean = state.max_mean
-    new = BOState(post, best_x, best_y, best_index, t.astype(jnp.int32), max_mean, done)
+    new = BOState(post, state.params0, best_x, best_y, best_index, t.astype(jnp.int32), max_mean, done)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), state, new)
 
 

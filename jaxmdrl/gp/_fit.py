@@ -41,7 +41,9 @@ class FitConfig:
     ``fit_noise`` / ``fit_mean``: whether noise / mean parameters move; ``min_noise``:
     lower bound of the noise variance relative to the kernel's prior variance (default
     1e-10 in float64, 1e-5 in float32, where a smaller noise makes the Cholesky fail);
-    ``penalty``: add the PILCO length-scale / signal-to-noise penalty.
+    ``penalty``: add the PILCO length-scale / signal-to-noise penalty;
+    ``lengthscale_bounds``: optional ``(lo, hi)`` for every ARD length-scale (input units;
+    e.g. to keep a BO model from the white-noise optimum with tiny length-scales).
     """
 
     optimizer: str = static_field(default="lbfgs")
@@ -57,6 +59,7 @@ class FitConfig:
     penalty_power: float = static_field(default=30.0)
     ls_ratio: float = static_field(default=100.0)
     snr: float = static_field(default=500.0)
+    lengthscale_bounds: tuple | None = static_field(default=None)
 
 
 @dataclass
@@ -146,10 +149,12 @@ def _minimise(objective, p0, config: FitConfig):
 
 
 def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
-        jitter: float | None = None) -> tuple[GPParams, FitInfo]:
+        jitter: float | None = None, warm: GPParams | None = None) -> tuple[GPParams, FitInfo]:
     """Fit ``params`` to ``data`` by maximising the log marginal likelihood.
 
-    ``key`` draws the restart perturbations. Returns the best start's parameters (per
+    ``key`` draws the restart perturbations. ``warm`` (e.g. the previous fit) replaces the
+    last start when ``restarts >= 2``: restarts stay anchored at ``params`` while the
+    previous optimum is kept in the race. Returns the best start's parameters (per
     output when outputs are independent) and a :class:`FitInfo`. Pure and jittable
     (``config`` is static); vmap it over keys for replicates.
     """
@@ -179,11 +184,17 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
             val = val + _HINGE * sum(_hinge(a, _LOG_LO, _LOG_HI)
                                      for a in jax.tree_util.tree_leaves(p.kernel))
             val = val + _HINGE * _hinge(p.log_noise - _log_signal(p, X), log_rel_lo, _LOG_HI)
+            if config.lengthscale_bounds is not None:
+                lo, hi = (math.log(b) for b in config.lengthscale_bounds)
+                val = val + _HINGE * sum(_hinge(ls, lo, hi)
+                                         for ls, _ in p.kernel.stationary_parts())
             val = val / n
             return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))
         return objective
 
     starts = _perturb(key, params, config)  # leaves [R, ...]
+    if warm is not None and config.restarts >= 2:
+        starts = jax.tree_util.tree_map(lambda a, w: a.at[-1].set(w), starts, warm)
     if params.mean.shared:
         obj = objective_for(Yres)
         p, vals, steps = jax.vmap(lambda p0: _minimise(obj, p0, config))(starts)
