@@ -5,8 +5,8 @@ a NumPy batch of the same unicycle, and MuJoCo C stepping the same wheeled model
     python bench/pgella.py [--quick] [--json out.json]
 
 Full mode: 20 robots x 6 trials, 20 + 80 FD iterations x 15 rollouts x 50 steps (seed §4.1)
-on both models. Quick: the unicycle at full size, the MJX robot at 4 robots x 1 trial x (2 + 2)
-iterations. On a GPU, the same script runs the MJX experiment at full size in one call.
+on both models (the MJX one is for a GPU: on a 2-core CPU it takes about an hour). Quick: the
+unicycle experiment at full size and the rollout throughputs; no MJX experiment.
 """
 
 from __future__ import annotations
@@ -37,26 +37,32 @@ def experiment_row(rec, model, robots, trials, pg_iters, more_iters):
             p_values=s["p_values"], never_below=s["never_below"])
 
 
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def numpy_features(pose, goals):
+    """Eq. 3 features (B, 4) of poses (B, 3) relative to goals (B, 2) (goal heading 0)."""
+    d = goals - pose[:, :2]
+    rho = np.sqrt((d**2).sum(1) + 1e-12)
+    bearing = np.arctan2(d[:, 1], d[:, 0])
+    g, p = _wrap(bearing - pose[:, 2]), _wrap(bearing)
+    small = np.abs(g) < 1e-6
+    sinc = np.where(small, 1.0, np.sin(g) / np.where(small, 1.0, g))
+    return np.stack([rho * np.cos(g), g, np.cos(g) * sinc * (g + p), np.ones(len(rho))], 1)
+
+
 def numpy_unicycle(theta, goals, dist, cfg, noise):
     """The same rollout as envs.unicycle.rollout for a batch, in NumPy float64 (the peer)."""
-    n = goals.shape[0]
-    pose = np.zeros((n, 3))
-    th = theta.reshape(4, 2)
-    total = np.zeros(n)
+    pose = np.zeros((goals.shape[0], 3))
+    total = np.zeros(goals.shape[0])
     for h in range(cfg.horizon):
-        d = goals - pose[:, :2]
-        rho = np.sqrt((d**2).sum(1) + 1e-12)
-        bearing = np.arctan2(d[:, 1], d[:, 0])
-        wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
-        g, p = wrap(bearing - pose[:, 2]), wrap(bearing)
-        sinc = np.where(np.abs(g) < 1e-6, 1.0, np.sin(g) / np.where(np.abs(g) < 1e-6, 1.0, g))
-        f = np.stack([rho * np.cos(g), g, np.cos(g) * sinc * (g + p), np.ones(n)], 1)
-        a = f @ th + noise[:, h]
+        a = numpy_features(pose, goals) @ theta.reshape(4, 2) + noise[:, h]
         u = cfg.u_max * np.tanh(a[:, 0] / cfg.u_max)
         w = cfg.omega_max * np.tanh(a[:, 1] / cfg.omega_max) + dist
         mid = pose[:, 2] + 0.5 * cfg.dt * w
-        pose = np.stack([pose[:, 0] + cfg.dt * u * np.cos(mid), pose[:, 1] + cfg.dt * u * np.sin(mid),
-                         wrap(pose[:, 2] + cfg.dt * w)], 1)
+        pose = np.stack([pose[:, 0] + cfg.dt * u * np.cos(mid),
+                         pose[:, 1] + cfg.dt * u * np.sin(mid), _wrap(pose[:, 2] + cfg.dt * w)], 1)
         total -= np.sqrt(((goals - pose[:, :2])**2).sum(1) + 1e-12)
     return total / cfg.horizon
 
@@ -89,17 +95,21 @@ def wheeled_throughput(rec, batch, c_rollouts):
     n_sub = int(round(cfg.dt / m.opt.timestep))
     goals, dist = np.asarray(tasks.goal), np.asarray(tasks.disturbance)
 
+    th = np.asarray(theta, np.float64).reshape(4, 2)
+
     def c_rollouts_fn():
         d = mujoco.MjData(m)
         for i in range(c_rollouts):
             mujoco.mj_resetData(m, d)
+            goal, wd = goals[i % batch][None], dist[i % batch]
             for _ in range(cfg.horizon):
                 w, x, y, z = d.qpos[3:7]
-                pose = jnp.asarray([d.qpos[0], d.qpos[1], np.arctan2(2 * (w * z + x * y),
-                                                                      1 - 2 * (y * y + z * z))])
-                obs = U.polar_state(pose, jnp.asarray(goals[i % batch]), jnp.float32(0.0))
-                a = np.asarray(U.aicardi_features(obs)) @ np.asarray(theta).reshape(4, 2)
-                d.ctrl[:] = np.asarray(W.wheel_targets(cfg, jnp.asarray(a), dist[i % batch]))
+                yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                a = numpy_features(np.array([[d.qpos[0], d.qpos[1], yaw]]), goal)[0] @ th
+                u = cfg.u_max * np.tanh(a[0] / cfg.u_max)
+                om = cfg.omega_max * np.tanh(a[1] / cfg.omega_max) + wd
+                half = 0.5 * W.WHEEL_BASE * om
+                d.ctrl[:] = [(u - half) / W.WHEEL_RADIUS, (u + half) / W.WHEEL_RADIUS]
                 for _ in range(n_sub):
                     mujoco.mj_step(m, d)
 
@@ -118,9 +128,7 @@ def main():
     experiment_row(rec, "unicycle", 20, 6, 20, 80)
     unicycle_throughput(rec, 1800 if args.quick else 18000)
     wheeled_throughput(rec, 64 if args.quick else (4096 if gpu else 600), 4 if args.quick else 20)
-    if args.quick:
-        experiment_row(rec, "diffdrive", 4, 1, 2, 2)
-    else:
+    if not args.quick:   # the MJX experiment compiles for minutes on a CPU: full mode only
         experiment_row(rec, "diffdrive", 20, 6, 20, 80)
     block(jnp.zeros(()))
     rec.finish(args.json)
