@@ -701,8 +701,11 @@ def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
     def execute(key, pose, genotype):
         out = fn(genotype[None], dmg)
         rel = jnp.concatenate([out.xy[0], out.yaw[:1]])
-        rel = jnp.where(out.valid[0], rel, jnp.zeros(3))
-        return compose(pose, rel), ~move_free(world, pose, rel) | ~out.valid[0]
+        # the env's ``valid`` is False for most gaits with a leg removed although their
+        # outcomes are finite and plausible: only a non-finite outcome is discarded here.
+        finite = jnp.all(jnp.isfinite(rel))
+        rel = jnp.where(finite, rel, jnp.zeros(3))
+        return compose(pose, rel), ~move_free(world, pose, rel)
 
     reach = float(np.percentile(np.linalg.norm(np.asarray(rep.outcomes)[:, :2], axis=1), 95))
     config = RTEConfig(outcome_scale=reach, lengthscale=0.05, gp_capacity=64,
