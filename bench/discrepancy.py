@@ -13,7 +13,7 @@ time (``compile_s`` = first run - a repeat of the same case). There is no peer t
 names effects (MuJoCo's ``mujoco.sysid`` only fits declared parameters), so
 ``peer`` is null.
 
-    python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot,hexapod]
+    python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot[,hexapod]]
 """
 
 from __future__ import annotations
@@ -128,7 +128,10 @@ def synth(name, effects, dt, N, T, seed):
 
 def main():
     p = parser(__doc__.split("\n")[0])
-    p.add_argument("--models", default="cartpole,pendubot,hexapod")
+    # hexapod: opt in; on this 2-core CPU its MJX replay (contacts, Newton while-loop)
+    # hung in XLA (all threads in futex waits) before finishing, see the issue note
+    p.add_argument("--models", default="cartpole,pendubot",
+                   help="comma list of cartpole, pendubot, hexapod")
     p.add_argument("--trajectories", type=int, default=20)
     p.add_argument("--steps", type=int, default=200)
     args = p.parse_args()
