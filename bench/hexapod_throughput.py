@@ -67,7 +67,7 @@ def run_throughput(rec: Recorder, quick: bool, batch_sizes=None, episode_s: floa
     fast, slow = ("mjx", "native") if on_gpu else ("native", "mjx")
     rows = []
     for B in batch_sizes:
-        reps = 3 if B <= 1024 else 1
+        reps = 3 if B <= 256 else 1
         c_f, r_f, v_f = _time_backend(fast, B, config, reps)
         peer_value, c_s, v_s = None, None, None
         if not (on_gpu and B > 4096):

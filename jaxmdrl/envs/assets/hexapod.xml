@@ -21,12 +21,14 @@
        leave contacts unresolved: with 2, random gaits spend ~20 % of the time airborne and a
        1e-6 rad perturbation changes the 5-s displacement by a median 18 cm (chaotic); with 4,
        airborne time is ~0.5 % and MJX (float32) matches MuJoCo C (float64) to the millimetre
-       for most gaits over 5 s.
+       for most gaits over 5 s. Islands are off (one robot is one island: same result, ~10 %
+       faster in MuJoCo C) and autoreset is off (a diverging simulation stays NaN, so it can be
+       flagged invalid instead of silently restarting).
      - sensors: world position of each foot centre (18 values), used for the duty-factor descriptor. -->
 <mujoco model="hexapod">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.015" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="6">
-    <flag eulerdamp="disable" autoreset="disable"/>
+    <flag eulerdamp="disable" autoreset="disable" island="disable"/>
   </option>
   <size memory="1M"/>
   <default>
