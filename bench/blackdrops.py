@@ -40,6 +40,27 @@ def run_blackdrops(replicates: int, episodes: int, max_evals: int, seed: int = 0
     return cfg, out["summary"], driver, total, records
 
 
+def _brax_on_new_jax() -> None:
+    """brax 0.14.2's PPO calls ``jax.device_put_replicated`` / ``device_put_sharded``,
+    removed from jax 0.10: give it drop-in replacements (stack along a device axis and
+    shard it), for this benchmark process only."""
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    def put_sharded(shards, devices):
+        sharding = NamedSharding(Mesh(list(devices), ("d",)), PartitionSpec("d"))
+        return jax.tree_util.tree_map(lambda *a: jax.device_put(jnp.stack(a), sharding), *shards)
+
+    def put_replicated(x, devices):
+        return put_sharded([x] * len(devices), devices)
+
+    for name, fn in (("device_put_replicated", put_replicated), ("device_put_sharded", put_sharded)):
+        try:
+            getattr(jax, name)
+        except AttributeError:
+            setattr(jax, name, fn)
+
+
 def run_ppo(target: float, num_timesteps: int, num_envs: int, seed: int = 0):
     """brax PPO on the same MJX cart-pole; returns (interaction_s to reach ``target`` or
     None, best eval reward, wall s, curve)."""
@@ -47,6 +68,7 @@ def run_ppo(target: float, num_timesteps: int, num_envs: int, seed: int = 0):
 
     from jaxmdrl.envs.cartpole import CartPole
 
+    _brax_on_new_jax()
     task = CartPole()
     env = task.as_brax_env()
     curve = []
