@@ -7,7 +7,9 @@ kernel + white noise, maximum marginal likelihood from 3 starts (scikit-learn:
 L-BFGS-B with ``n_restarts_optimizer=2``; jaxmdrl: ``gp.fit`` with ``restarts=3``, all
 starts vmapped, analytic LML gradient). E outputs = E independent GPs (scikit-learn:
 E separate regressors, times summed). Timed: fit, then predict mean and variance at
-1000 test points. Accuracy: log marginal likelihood (summed over outputs) and test RMSE.
+1000 test points. Accuracy: log marginal likelihood (summed over outputs) and test RMSE. Wall time and
+process CPU time (all threads) are both reported: on a shared, oversubscribed machine
+the CPU-time ratio is the steadier one.
 jaxmdrl runs in float32 unless ``--x64``.
 """
 
@@ -43,6 +45,7 @@ def run_sklearn(X, Y, Xs, Fs):
     from sklearn.gaussian_process.kernels import ConstantKernel as C
 
     lml, se = 0.0, 0.0
+    c0 = time.process_time()
     t0 = time.perf_counter()
     for k in range(Y.shape[1]):
         kern = C(1.0) * RBF(np.ones(X.shape[1])) + WhiteKernel(0.1)
@@ -53,7 +56,7 @@ def run_sklearn(X, Y, Xs, Fs):
         lml += m.log_marginal_likelihood_value_
         se += float(np.sum((mean - Fs[:, k]) ** 2))
     wall = time.perf_counter() - t0
-    return wall, lml, np.sqrt(se / Fs.size)
+    return wall, lml, np.sqrt(se / Fs.size), time.process_time() - c0
 
 
 def make_ours(d, e, dtype):
@@ -79,6 +82,8 @@ def make_ours(d, e, dtype):
 def main():
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--x64", action="store_true", help="run jaxmdrl in float64")
+    p.add_argument("--max-n", type=int, default=None,
+                   help="full grid only up to this N (scikit-learn takes minutes at N=1000)")
     args = p.parse_args()
     import jax
 
@@ -89,6 +94,8 @@ def main():
     rec = Recorder("gp", args.quick, peers=("scikit-learn",))
     dtype = jnp.float64 if args.x64 else jnp.float32
     grid = GRID_QUICK if args.quick else GRID_FULL
+    if args.max_n is not None:
+        grid = [g for g in grid if g[0] <= args.max_n]
     repeats = 1 if args.quick else 3
     for n, d, e in grid:
         X, Y, Xs, Fs = make_data(n, d, e)
@@ -98,22 +105,27 @@ def main():
         t0 = time.perf_counter()
         block(fit_predict(*args_j))
         first = time.perf_counter() - t0
-        runs = []
+        runs, cpus = [], []
         for _ in range(repeats):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             mean, var, lml = block(fit_predict(*args_j))
             runs.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
         ours = statistics.median(runs)
         rmse = float(np.sqrt(np.mean((np.asarray(mean, np.float64) - Fs) ** 2)))
         lml_ours = float(np.sum(np.asarray(lml, np.float64)))
         sk = [run_sklearn(X, Y, Xs, Fs) for _ in range(1 if n >= 1000 else repeats)]
         sk_wall = statistics.median(s[0] for s in sk)
-        _, sk_lml, sk_rmse = sk[0]
+        _, sk_lml, sk_rmse, _ = sk[0]
+        sk_cpu = statistics.median(s[3] for s in sk)
         case = f"n{n}-d{d}-e{e}"
         rec.row(case, "fit+predict_s", "lower", ours, compile_s=max(first - ours, 0.0),
                 peer="scikit-learn", peer_value=sk_wall, lml_ours=lml_ours, lml_peer=sk_lml,
                 rmse_ours=rmse, rmse_peer=sk_rmse,
                 dtype="float64" if args.x64 else "float32")
+        rec.row(case, "fit+predict_cpu_s", "lower", statistics.median(cpus),
+                peer="scikit-learn", peer_value=sk_cpu)
         rec.row(case, "test_rmse", "lower", rmse, peer="scikit-learn", peer_value=sk_rmse)
     rec.finish(args.json)
 

@@ -121,7 +121,9 @@ def _append_or_refit(post: GPPosterior, x, y) -> GPPosterior:
 
 def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
             refit=None) -> BOState:
-    """Record trial ``x [D]`` -> ``y [E]`` (or scalar): incremental GP update, optional
+    """Record trial ``x [D]`` -> ``y [E]`` (or scalar; the measured value, including any
+    ``Candidates.prior_mean``: the GP gets ``y - prior_mean[index]``; ``index`` is the
+    candidate's index, -1 in a box): incremental GP update, optional
     hyper-parameter refit, best-so-far and stopping rules. A done state is unchanged.
 
     ``refit`` (bool array) overrides the ``hp_period`` schedule; :func:`bo_run` passes
@@ -132,7 +134,11 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
     E = state.post.params.num_outputs
     y = jnp.broadcast_to(jnp.asarray(y, state.best_y.dtype), (E,))
     x = jnp.asarray(x, state.best_x.dtype)
-    post = _append_or_refit(state.post, x, y)
+    y_gp = y
+    if isinstance(space, Candidates):  # the GP models y - prior_mean
+        prior = space.prior_mean[jnp.clip(index, 0, space.points.shape[0] - 1)]
+        y_gp = y.at[config.output].add(-prior)
+    post = _append_or_refit(state.post, x, y_gp)
     t = state.num_trials + 1
     if config.hp_period > 0:
         if refit is None:
@@ -180,14 +186,16 @@ def bo_run(key, params: GPParams, objective: Callable, space, config: BOConfig,
     Jit it (``config`` and ``objective`` static) and vmap it over keys for replicates."""
     T = config.max_trials if num_steps is None else num_steps
     state = bo_init(params, space, config)
-    keys = jax.random.split(key, T)
 
-    def body(s, xs):
-        k, i = xs
+    def body(carry, i):
+        k, s = carry
+        k, k_step = jax.random.split(k)
         refit = None
         if config.hp_period > 0:
             t = i + 1
             refit = (t >= config.num_init) & ((t - config.num_init) % config.hp_period == 0)
-        return bo_step(k, s, objective, space, config, refit)
+        s, metrics = bo_step(k_step, s, objective, space, config, refit)
+        return (k, s), metrics
 
-    return jax.lax.scan(body, state, (keys, jnp.arange(T)))
+    (_, state), metrics = jax.lax.scan(body, (key, state), jnp.arange(T))
+    return state, metrics

@@ -32,7 +32,8 @@ class Box:
 class Candidates:
     """A finite search space: ``points [M, D]``, ``mask [M]`` (False = empty cell, never
     chosen), ``prior_mean [M]`` added to the GP mean (0 for a GP on raw targets; an
-    archive's fitness when the GP models ``y - prior``)."""
+    archive's fitness for a GP on ``y - prior``: :func:`bo_tell` subtracts it from the
+    measured ``y`` of the chosen candidate)."""
 
     points: jnp.ndarray
     mask: jnp.ndarray
