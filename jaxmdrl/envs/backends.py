@@ -203,7 +203,8 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
     """The jittable batched MJX evaluation ``(params [B...], edit) -> dict [B, ...]``.
 
     Pure and traceable: it can be called inside another ``jit`` (e.g. an adaptation loop that
-    uses the simulator as its "robot"), and vmapped further over leading axes.
+    uses the simulator as its "robot"), and vmapped further over leading axes. On a CPU, jit
+    it with ``compiler_options=jit_options()`` (see ``CPU_SAFE_COMPILER_OPTIONS``).
     """
     key = ("mjx_fn", batch_edit)
     if key in spec._cache:
@@ -237,10 +238,25 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
     return fn
 
 
+# XLA:CPU can wedge (all threads idle, the caller blocked forever) when two batched LAPACK
+# Cholesky calls (MJX factorises M, the Newton Hessian and the implicit-integration matrix
+# under vmap) run at once and each waits for batch tasks on the same small intra-op pool;
+# seen here on a 2-core machine under load. Single-threaded Eigen for the MJX program avoids
+# it (the same remedy as XLA_FLAGS=--xla_cpu_multi_thread_eigen=false, scoped to this jit).
+# Callers who jit mjx_rollout_fn themselves on a CPU should pass these options too.
+CPU_SAFE_COMPILER_OPTIONS = {"xla_cpu_multi_thread_eigen": False}
+
+
+def jit_options() -> dict:
+    """``compiler_options`` for jitting an MJX rollout on the default device."""
+    return dict(CPU_SAFE_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
 def _mjx_summary(spec, params, edit, batch_edit):
     key = ("mjx_jit", batch_edit)
     if key not in spec._cache:
-        spec._cache[key] = jax.jit(mjx_rollout_fn(spec, batch_edit))
+        spec._cache[key] = jax.jit(mjx_rollout_fn(spec, batch_edit),
+                                   compiler_options=jit_options())
     return spec._cache[key](params, edit)
 
 
