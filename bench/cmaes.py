@@ -107,28 +107,33 @@ def main():
              ("ellipsoid", 40), ("rosenbrock", 40), ("rastrigin", 10)]
     for name, D in cases:
         case = f"{name}{'-ipop' if name == 'rastrigin' else ''}-d{D}"
-        # pycma (the slow D = 40 cases get fewer seeds in --quick)
-        S_peer = 1 if (quick and D == 40 and name != "sphere") else S
+        # pycma (the slow D = 40 cases, 8-15 s a run on an idle 2-core CPU, are skipped
+        # in --quick: their rows then compare with evosax only)
+        S_peer = 0 if (quick and D == 40 and name != "sphere") else S
         peer = [pycma_evals(name, D, s, TARGET, MAX_EVALS, timed=True) for s in range(S_peer)]
-        peer_evals = float(np.median([e for e, _ in peer]))
-        peer_wall = float(np.median([w for _, w in peer]))
+        peer_evals = float(np.median([e for e, _ in peer])) if peer else None
+        peer_wall = float(np.median([w for _, w in peer])) if peer else None
         # jaxmdrl
         fn = jax.jit(ours_runner(name, D))
         seed_args = [(jax.random.key(s), jnp.asarray(x0_for(name, D, s), jnp.float32)) for s in range(S)]
-        compile_s, walls, outs = time_seeds(fn, seed_args)
+        compile_s, walls, outs = time_seeds(fn, seed_args, repeats=3)
         ours_evals = float(np.median([float(o.evals) if bool(o.reached) else np.inf for o in outs]))
         ours_wall = float(statistics.median(walls))
-        rec.row(case, "wall_s", "lower", ours_wall, compile_s, peer="pycma", peer_value=peer_wall,
-                seeds=S, peer_seeds=S_peer)
+        if peer:
+            rec.row(case, "wall_s", "lower", ours_wall, compile_s, peer="pycma",
+                    peer_value=peer_wall, seeds=S, peer_seeds=S_peer)
         if name != "rastrigin":
             efn = jax.jit(evosax_runner(name, D))
-            e_compile, e_walls, e_outs = time_seeds(efn, seed_args)
+            e_compile, e_walls, e_outs = time_seeds(efn, seed_args, repeats=3)
             evo_evals = float(np.median([float(n) if float(f) <= TARGET else np.inf for f, n in e_outs]))
             evo_wall = float(statistics.median(e_walls))
             rec.row(case, "wall_s", "lower", ours_wall, compile_s, peer="evosax", peer_value=evo_wall,
                     peer_compile_s=e_compile, seeds=S)
-        rec.row(case, "evals", "lower", ours_evals, peer="pycma", peer_value=peer_evals,
-                seeds=S, peer_seeds=S_peer)
+        if peer:
+            rec.row(case, "evals", "lower", ours_evals, peer="pycma", peer_value=peer_evals,
+                    seeds=S, peer_seeds=S_peer)
+        rec.row(case, "reached_fraction", "higher", float(np.mean(np.isfinite(
+            [float(o.evals) if bool(o.reached) else np.inf for o in outs]))), seeds=S)
         if name != "rastrigin":
             rec.row(case, "evals", "lower", ours_evals, peer="evosax", peer_value=evo_evals, seeds=S)
 

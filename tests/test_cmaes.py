@@ -93,8 +93,7 @@ def tutorial_generation(m, sigma, C, p_s, p_c, g, X, f, lam, active=True):
     return m_new, sigma_new, C_new, p_s_new, p_c_new
 
 
-@pytest.mark.x64
-@pytest.mark.parametrize("active", [True, False])
+@pytest.mark.parametrize("active", [pytest.param(True, marks=pytest.mark.x64), False])
 def test_one_generation_matches_tutorial_numpy(active):
     """tell() after a few generations (C != I, paths != 0) equals the NumPy transcription."""
     D, lam = 6, 11
@@ -105,17 +104,15 @@ def test_one_generation_matches_tutorial_numpy(active):
         Z = X @ jnp.asarray(R, X.dtype).T
         return jnp.sum(10.0 ** (3 * jnp.arange(D) / (D - 1)) * Z ** 2, axis=-1)
 
-    @jax.jit
-    def step(key, state):
-        X, state = cmaes.ask(key, state, cfg)
-        return cmaes.tell(state, rotated_ellipsoid(X), cfg), X
-
+    ask = jax.jit(lambda k, s: cmaes.ask(k, s, cfg))
+    tell = jax.jit(lambda s, f: cmaes.tell(s, f, cfg))
     state = cmaes.init(jnp.full(D, 1.0), 0.7, cfg)
     for k in jax.random.split(jax.random.key(1), 7):
-        state, _ = step(k, state)
-    X, state_asked = jax.jit(lambda k, s: cmaes.ask(k, s, cfg))(jax.random.key(2), state)
+        X, state = ask(k, state)
+        state = tell(state, rotated_ellipsoid(X))
+    X, state_asked = ask(jax.random.key(2), state)
     fit = rotated_ellipsoid(X)
-    new = jax.jit(lambda s, f: cmaes.tell(s, f, cfg))(state_asked, fit)
+    new = tell(state_asked, fit)
 
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
     ref = tutorial_generation(f64(state.mean), float(state.sigma), f64(state.C),
@@ -326,7 +323,6 @@ def test_maximize_switch():
     np.testing.assert_allclose(np.asarray(res.best_x), 1.0, atol=1e-3)
 
 
-@pytest.mark.x64
 def test_64_replicates_vmapped_compile_once():
     """64 replicates of a whole run in one vmapped call; new keys do not recompile."""
     fn = _ours_runner("sphere", 10)
@@ -350,3 +346,29 @@ def test_evaluations_to_target_within_1p5x_of_pycma_d40(name):
     peer, peer_all = _pycma_median(name, 40)
     assert np.isfinite(ours), ours_all
     assert peer / 1.5 <= ours <= 1.5 * peer, (ours_all, peer_all)
+
+
+def test_black_drops_configuration_noisy_maximisation():
+    """The Black-DROPS set-up in one jitted, vmapped call: maximise a noisy reward with
+    bounds [-5, 5], IPOP (1 restart), elitism and uncertainty handling."""
+    D = 6
+    target = jnp.linspace(-4.0, 4.0, D)
+
+    def reward(key, X):  # [P, D] -> [P], noise std 0.05
+        return -jnp.sum((X - target) ** 2, -1) + 0.05 * jax.random.normal(key, (X.shape[0],))
+
+    fn = jax.jit(jax.vmap(lambda k: cmaes.minimize(
+        reward, jnp.zeros(D), 1.0, k, maximize=True, noisy=True, lower=-5.0, upper=5.0,
+        restarts="ipop", max_restarts=1, elitism=True, uncertainty=True, max_evals=3000)))
+    res = fn(jax.random.split(jax.random.key(5), 4))
+    assert fn._cache_size() == 1
+    # the budget is checked once per generation: at most one generation (UH averages up
+    # to 16 evaluations of lam + R candidates) beyond it
+    assert np.all(np.asarray(res.evals) <= 3000 + 16 * (10 + 3))
+    assert np.all(np.abs(np.asarray(res.best_x)) <= 5.0)
+    # no early stop: the default ftarget (None) is no target, also when maximising
+    assert np.all(np.asarray(res.evals) >= 3000)
+    # the best-ever candidate is close to the optimum (inside the identity region of the
+    # bound transformation, |x| <= 4.75)
+    np.testing.assert_allclose(np.asarray(res.best_x), np.broadcast_to(target, (4, D)), atol=0.3)
+    assert np.all(np.asarray(res.best_f) > -0.1)

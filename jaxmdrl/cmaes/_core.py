@@ -96,10 +96,12 @@ class CMAESConfig:
         the condition number an eigendecomposition still resolves.
       stagnation: enable the stagnation criterion.
       history: H, capacity of the per-generation f history (stagnation window).
-      eigen_every: 0 = lazy eigendecomposition every max(1, floor(0.5 / (D (c1 + cmu))))
-        generations (pycma's lazy gap; the tutorial's B.2 suggests 1 / (10 D (c1 +
-        cmu))); k > 0 = every k generations (1 = exactly the tutorial). The eigh of C is
+      eigen_every: 0 = lazy eigendecomposition once more than 0.5 / (D (c1 + cmu))
+        generations have passed (pycma's lazy gap; the tutorial's B.2 suggests
+        1 / (10 D (c1 + cmu))); k > 0 = every k generations (1 = exactly the tutorial). The eigh of C is
         the dominant cost of a generation for D >= 20 on a CPU.
+      bounded: apply ``to_bounds`` to the population (``minimize`` turns it off when
+        neither lower nor upper is given; with ``False`` the state's bounds are ignored).
       noeffect: multiplier of the no-effect-axis / no-effect-coordinate steps (pycma:
         0.1 sigma d_i b_i and 0.2 sigma sqrt(C_ii)); None = 1 in float64 and 10 in
         float32, whose mean still moves usefully at steps of a few ulps.
@@ -128,6 +130,7 @@ class CMAESConfig:
     history: int = static_field(default=0)
     eigen_every: int = static_field(default=0)
     noeffect: float | None = static_field(default=None)
+    bounded: bool = static_field(default=True)
 
     # ---- derived static sizes --------------------------------------------------------
     @property
@@ -369,6 +372,8 @@ def ask(key, state: CMAESState, config: CMAESConfig):
                               1, config.rcap_for(P)).astype(jnp.int32)
         num_reeval = jnp.minimum(num_reeval, state.popsize)
     state = state.replace(population=X, num_reeval=num_reeval)
+    if not config.bounded:
+        return X, state
     return to_bounds(X, state.lower, state.upper), state
 
 
@@ -502,7 +507,10 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
     if config.eigen_every > 0:
         every = jnp.asarray(config.eigen_every, jnp.int32)
     else:
-        every = jnp.maximum(1, jnp.floor(0.5 / (D * (c1 + cmu))).astype(jnp.int32))
+        # pycma's lazy gap: a new eigendecomposition once more than 0.5 / (D (c1 + cmu))
+        # generations have passed since the last one
+        gap = 0.5 / (D * (c1 + cmu))
+        every = jnp.floor(gap).astype(jnp.int32) + 1
     do_eig = (gen - state.eigen_gen) >= every
 
     def eig(C):
@@ -523,8 +531,9 @@ def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -
     best_f = jnp.minimum(f_best, state.best_f)
     f_median = f_sorted[jnp.maximum(lam // 2, 0)]
     slot = jnp.mod(state.gen, H)
-    hist_best = state.hist_best.at[slot].set(f_best)
-    hist_median = state.hist_median.at[slot].set(f_median)
+    at_slot = jnp.arange(H) == slot  # a select, cheaper than a scatter under vmap
+    hist_best = jnp.where(at_slot, f_best, state.hist_best)
+    hist_median = jnp.where(at_slot, f_median, state.hist_median)
 
     new = state.replace(
         mean=mean, sigma=sigma, C=C, B=B, eigvals_sqrt=dsq, p_sigma=p_sigma, p_c=p_c,
@@ -586,7 +595,10 @@ def _stop_criteria(state: CMAESState, config: CMAESConfig, f_sorted, lam, sp):
         old_idx = jnp.mod(gen - W + k, H)
 
         def med(a, idx):
-            return jnp.sort(a[idx])[10]  # upper median of 20
+            # upper median of 20 without a sort: the smallest v with #{x <= v} >= 11
+            v = a[idx]
+            count = jnp.sum(v[None, :] <= v[:, None], axis=1)
+            return jnp.min(jnp.where(count >= 11, v, jnp.inf))
 
         def stagnated(_):
             return ((med(state.hist_best, new_idx) >= med(state.hist_best, old_idx))

@@ -82,7 +82,7 @@ def restart(key, state: CMAESState, config: CMAESConfig, mean=None) -> CMAESStat
 
 def minimize(f: Callable, x0, sigma0, key, *, config: CMAESConfig | None = None,
              maximize: bool = False, noisy: bool = False, lower=None, upper=None,
-             max_evals: int | None = None, ftarget: float = -jnp.inf,
+             max_evals: int | None = None, ftarget: float | None = None,
              restart_low=None, restart_high=None, **config_kwargs) -> CMAESResult:
     """Run CMA-ES (with IPOP/BIPOP restarts when configured) to a stopping rule.
 
@@ -102,7 +102,7 @@ def minimize(f: Callable, x0, sigma0, key, *, config: CMAESConfig | None = None,
       lower, upper: box bounds, [D] or scalars (see ``to_bounds``; the Black-DROPS
         default is -5, 5).
       max_evals: evaluation budget (default 900 (D + 3)^2, libcmaes' default).
-      ftarget: stop as soon as best f <= ftarget (>= when maximising).
+      ftarget: stop as soon as best f <= ftarget (>= when maximising); None: no target.
       restart_low, restart_high: [D]; when given, every restart starts from a mean drawn
         uniformly in this box (default: from x0).
     Returns: ``CMAESResult``.
@@ -111,6 +111,7 @@ def minimize(f: Callable, x0, sigma0, key, *, config: CMAESConfig | None = None,
     if not jnp.issubdtype(x0.dtype, jnp.floating):
         x0 = x0.astype(jnp.result_type(float))
     if config is None:
+        config_kwargs.setdefault("bounded", lower is not None or upper is not None)
         config = CMAESConfig(dim=int(x0.shape[-1]), **config_kwargs)
     else:
         check(not config_kwargs, "give either config= or config fields, not both")
@@ -122,9 +123,9 @@ def minimize(f: Callable, x0, sigma0, key, *, config: CMAESConfig | None = None,
     if max_evals is None:
         max_evals = 900 * (D + 3) ** 2
     max_evals = jnp.asarray(max_evals, jnp.int32)
-    ftarget_int = sign * jnp.asarray(ftarget, dtype)
+    ftarget_int = (jnp.asarray(-jnp.inf, dtype) if ftarget is None
+                   else sign * jnp.asarray(ftarget, dtype))
     uniform_restarts = restart_low is not None
-    check(ftarget is not None, "ftarget must be a number (-inf for none)")
     if uniform_restarts:
         check(restart_high is not None, "give restart_high together with restart_low")
         r_lo = jnp.broadcast_to(jnp.asarray(restart_low, dtype), (D,))
