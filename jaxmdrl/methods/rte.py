@@ -599,12 +599,15 @@ def summarize(state: RTEState, config: RTEConfig) -> dict:
 # ----------------------------------------------------------------------------- robots
 
 
-def diffdrive_world(goal_radius: float = 0.125, cell: float = 0.1) -> World:
-    """The planner's map of ``envs/assets/diffdrive.xml``."""
+def diffdrive_world(goal_radius: float = 0.125, cell: float = 0.1,
+                    margin: float = 0.05) -> World:
+    """The planner's map of ``envs/assets/diffdrive.xml``; the robot's disc is inflated by
+    ``margin`` [m] (without it, grazing moves that the planner's 4-point arc check passes
+    touch a box in MJX: 8% of RTE replicates collided over 50 replicates)."""
     from jaxmdrl.envs import diffdrive
 
     a = diffdrive.arena()
-    return make_world(a.boxes, a.low, a.high, a.robot_radius, goal_radius, cell)
+    return make_world(a.boxes, a.low, a.high, a.robot_radius + margin, goal_radius, cell)
 
 
 def diffdrive_repertoire(key: jax.Array, iterations: int = 40, batch_size: int = 128,
@@ -639,7 +642,7 @@ def diffdrive_executor(gains: jax.Array, backend: str = "mjx") -> Executor:
             return ro.final, ro.collided
         return execute
     check(backend == "kinematic", f"backend must be 'mjx' or 'kinematic', got {backend!r}")
-    world = diffdrive_world()
+    world = diffdrive_world(margin=0.0)                      # the hull itself, as in MJX
 
     def execute_kin(key, pose, genotype):
         poses = diffdrive.kinematic_rollout(pose, genotype, gains)
