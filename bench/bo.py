@@ -58,8 +58,9 @@ def main():
     rec = Recorder("bo", args.quick)
     seeds = 4 if args.quick else 10
     repeats = 1 if args.quick else 3
-    acq = {"ucb": bo.UCB(0.5), "ei": bo.EI()}[args.acq]
     for problem in ("branin", "hartmann6"):
+        # UCB alpha: Limbo's 0.5 in 2-D, 2.0 in 6-D (0.5 stays on local maxima there)
+        acq = {"ucb": bo.UCB(0.5 if problem == "branin" else 2.0), "ei": bo.EI()}[args.acq]
         run, optimum = make_run(problem, acq, 200, args.hp_period)
         single = jax.jit(run)
         t0 = time.perf_counter()

@@ -81,12 +81,13 @@ def test_stop_ratio_and_done_state_is_frozen():
     params = gp.init_params(gp.Matern52ARD.create(1, lengthscale=0.1, variance=0.05),
                             gp.ZeroMean(), 1, noise=1e-3)
     config = bo.BOConfig(acquisition=bo.UCB(0.05), max_trials=5, num_init=0, stop_ratio=0.9)
-    # the GP models y - prior: the objective returns the residual
-    objective = lambda i: truth[i] - prior[i]  # noqa: E731
+    objective = lambda i: truth[i]  # noqa: E731  (the GP models y - prior)
     run = jax.jit(lambda k: bo.bo_run(k, params, objective, space, config))
     state, metrics = run(jax.random.key(0))
     assert bool(state.done) and int(state.num_trials) == 1
     assert int(state.best_index) == 3
+    np.testing.assert_allclose(state.best_y, 0.95, rtol=1e-6)
+    np.testing.assert_allclose(state.post.data.Y[0, 0], -0.05, rtol=1e-5)  # residual stored
     np.testing.assert_array_equal(metrics["valid"], [True, False, False, False, False])
 
     # while_loop on ~done gives the same state
@@ -127,7 +128,9 @@ SEEDS = 10
 @functools.lru_cache(maxsize=None)
 def _bo_runs(problem: str, acq_name: str):
     fn, dim, budget = {"branin": (bo.branin, 2, 60), "hartmann6": (bo.hartmann6, 6, 150)}[problem]
-    acq = {"ucb": bo.UCB(0.5), "ei": bo.EI()}[acq_name]
+    # UCB: Limbo's alpha = 0.5 in 2-D; in 6-D it is too greedy (5 of 10 seeds stayed on
+    # a local maximum of Hartmann-6), alpha = 2 explores enough.
+    acq = {"ucb": bo.UCB(0.5 if dim == 2 else 2.0), "ei": bo.EI()}[acq_name]
     space = bo.Box(jnp.zeros(dim), jnp.ones(dim))
     params = gp.init_params(gp.Matern52ARD.create(dim, lengthscale=0.3), gp.DataMean(), 1,
                             noise=1e-4)
