@@ -4,7 +4,6 @@ MJX on a CPU compiles slowly (~30 s), so every MJX comparison shares one compile
 (episode 5 s, batch 8, one damage per rollout), cached on the module-level rollout spec.
 """
 
-import functools
 import math
 
 import jax
@@ -263,7 +262,7 @@ def test_brax_env_steps_like_direct_mjx():
     actions = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 18)), jnp.float32)
     ctrls = (lo + hi) / 2 + (hi - lo) / 2 * np.asarray(actions, np.float64)   # [3, 18]
 
-    @functools.partial(jax.jit, compiler_options=backends.jit_options())
+    @jax.jit
     def both(key, actions, ctrls):
         s0 = env.reset(key)
 

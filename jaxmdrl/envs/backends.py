@@ -27,6 +27,15 @@ constants are not recomputed in either), start from the same state and apply the
 controls, so they agree up to the float32 (MJX) vs float64 (MuJoCo C) arithmetic and the
 solver's early exit; ``tests/test_hexapod.py`` states the tolerance.
 
+Known issue (jaxlib 0.10.2, XLA:CPU, seen on a 2-core machine under heavy load): the MJX
+program at B = 256 sometimes wedges for good (every thread idle, the caller blocked in
+``block_until_ready``): both intra-op threads sit in the batched LAPACK Cholesky's
+``ParallelBatchMap`` waiting for batch tasks that only they could run. Never seen at B <= 64
+(the tests use 8) nor on the native path; jit ``compiler_options`` with
+``xla_cpu_multi_thread_eigen=False`` did not prevent it. Untested remedy:
+``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` set before JAX starts. On a CPU use the
+native backend (the default, ``"auto"``).
+
 Time convention (both backends): the features of step ``t`` are computed from the state
 *after* step ``t`` (qpos, qvel) and from the sensors of the forward pass *of* step ``t``
 (``sensordata`` after ``mj_step`` / ``mjx.step``, i.e. evaluated at the state before it).
@@ -203,8 +212,7 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
     """The jittable batched MJX evaluation ``(params [B...], edit) -> dict [B, ...]``.
 
     Pure and traceable: it can be called inside another ``jit`` (e.g. an adaptation loop that
-    uses the simulator as its "robot"), and vmapped further over leading axes. On a CPU, jit
-    it with ``compiler_options=jit_options()`` (see ``CPU_SAFE_COMPILER_OPTIONS``).
+    uses the simulator as its "robot"), and vmapped further over leading axes.
     """
     key = ("mjx_fn", batch_edit)
     if key in spec._cache:
@@ -238,25 +246,10 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
     return fn
 
 
-# XLA:CPU can wedge (all threads idle, the caller blocked forever) when two batched LAPACK
-# Cholesky calls (MJX factorises M, the Newton Hessian and the implicit-integration matrix
-# under vmap) run at once and each waits for batch tasks on the same small intra-op pool;
-# seen here on a 2-core machine under load. Single-threaded Eigen for the MJX program avoids
-# it (the same remedy as XLA_FLAGS=--xla_cpu_multi_thread_eigen=false, scoped to this jit).
-# Callers who jit mjx_rollout_fn themselves on a CPU should pass these options too.
-CPU_SAFE_COMPILER_OPTIONS = {"xla_cpu_multi_thread_eigen": False}
-
-
-def jit_options() -> dict:
-    """``compiler_options`` for jitting an MJX rollout on the default device."""
-    return dict(CPU_SAFE_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
-
-
 def _mjx_summary(spec, params, edit, batch_edit):
     key = ("mjx_jit", batch_edit)
     if key not in spec._cache:
-        spec._cache[key] = jax.jit(mjx_rollout_fn(spec, batch_edit),
-                                   compiler_options=jit_options())
+        spec._cache[key] = jax.jit(mjx_rollout_fn(spec, batch_edit))
     return spec._cache[key](params, edit)
 
 

@@ -443,9 +443,8 @@ def evaluate_fn(config: HexapodConfig = HexapodConfig(), batch_damage: bool = Fa
     simulated damaged robot as the "real" robot). ``batch_damage``: the damage has axis B.
     ``backend="mjx"`` is pure JAX (differentiable, the GPU path); ``"native"`` runs MuJoCo C
     through ``jax.pure_callback`` (the fast path on a CPU; no gradients); ``"auto"`` picks
-    native on a CPU. Under ``vmap`` (e.g. over damages and seeds) both work. When jitting the
-    MJX version on a CPU, pass ``compiler_options=jaxmdrl.envs.backends.jit_options()``: it
-    avoids an XLA:CPU thread-pool wedge with batched Cholesky factorisations.
+    native on a CPU. Under ``vmap`` (e.g. over damages and seeds) both work. (MJX on a CPU
+    at large batches: see the known issue in :mod:`jaxmdrl.envs.backends`.)
     """
     spec = rollout_spec(config)
     fn = _backends.rollout_fn(spec, backend, batch_edit=batch_damage)
