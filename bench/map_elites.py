@@ -180,16 +180,15 @@ def hexapod_rows(rec: Recorder, quick: bool) -> None:
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--devices", default="one", choices=("one", "all"),
-                   help="'all': shard MAP-Elites batches over every local device "
-                        "(reserved for the multi-device issue; runs on one device now)")
+                   help="'all': also time hexapod MJX evaluation batches sharded over every "
+                        "local device (jaxmdrl.parallel) against one device of the machine")
     p.add_argument("--no-hexapod", action="store_true", help="skip the hexapod rows")
     p.add_argument("--ite", action="store_true",
                    help="also time IT&E with MJX inside jit (default on a GPU, not --quick)")
     args = p.parse_args()
-    if args.devices == "all" and jax.device_count() > 1:
-        print(f"  --devices all: {jax.device_count()} devices seen; multi-device MAP-Elites "
-              "is reserved for the multi-device issue, the rows below use one device")
     rec = Recorder("map_elites", quick=args.quick, peers=("ribs", "qdax"))
+    if args.devices == "all":
+        multi_device_rows(rec, args.quick)
     gpu = jax.devices()[0].platform != "cpu"
     evals = 1_024_000 if not args.quick else 512_000
     qdax_evals = 1_024_000 if (gpu or not args.quick) else 51_200
@@ -229,6 +228,29 @@ def main() -> None:
     if args.ite or (gpu and not args.quick):
         ite_rows(rec, seeds=10)
     rec.finish(args.json)
+
+
+def multi_device_rows(rec, quick: bool) -> None:
+    """Hexapod 5-s MJX evaluations/s with the batch split over all local devices
+    (``jaxmdrl.parallel.batch_map``) against one device of the same machine."""
+    from jaxmdrl.envs import hexapod as H
+    from jaxmdrl.parallel import batch_map
+
+    n = jax.device_count()
+    run = H.evaluate_fn(H.HexapodConfig(), backend="mjx")
+    fitness = lambda g: run(g, H.intact()).forward  # noqa: E731
+    sizes = (1024 * n,) if quick else (4096 * n, 16384 * n)
+    for b in sizes:
+        g = H.random_genotypes(jax.random.key(b), b)
+        res = {}
+        for devices in ("one", "all"):
+            fn = batch_map(fitness, devices)
+            compile_s, run_s, f = time_compiled(fn, g, repeats=2)
+            res[devices] = (b / run_s, compile_s, np.asarray(f))
+        same = bool(np.allclose(res["one"][2], res["all"][2], rtol=1e-4, atol=1e-4))
+        rec.row(f"hexapod-5s-B{b}-devices{n}", "evals_per_s", "higher", res["all"][0],
+                compile_s=res["all"][1], peer="jaxmdrl-1-device", peer_value=res["one"][0],
+                devices=n, goal_ratio=0.85 * n, same_fitness=same)
 
 
 def q_cov_ours(o, q):
