@@ -52,7 +52,8 @@ def evals_to(regret_curve, tol):
 
 def main():
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--hp-period", type=int, default=10)
+    p.add_argument("--hp-period", type=int, default=50,
+                   help="refit every so many trials (Limbo's benchmark: 50)")
     p.add_argument("--acq", default="ucb", choices=["ucb", "ei"])
     args = p.parse_args()
     rec = Recorder("bo", args.quick)
