@@ -196,11 +196,7 @@ def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     ax.set_xlabel("FD iteration after transfer")
     ax.set_ylabel("average reward (-m to goal)")
     ax.set_title(f"{model}: PG vs PG-ELLA (mean of {pg_c.shape[0]} robots; band: trials)")
-    ax.legend()
-    paths.append(os.path.join(fig_dir, f"pgella_curves_{model}.png"))
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(fig, ax, os.path.join(fig_dir, f"pgella_curves_{model}.png")))
 
     diff = el_c - pg_c
     m = diff.mean(0)
@@ -212,13 +208,19 @@ def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     ax.set_xlabel("FD iteration after transfer")
     ax.set_ylabel("change in average reward (m)")
     ax.set_title(f"{model}: positive transfer")
-    ax.legend()
-    paths.append(os.path.join(fig_dir, f"pgella_change_{model}.png"))
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(fig, ax, os.path.join(fig_dir, f"pgella_change_{model}.png")))
     return paths
 
+
+
+def _save(fig, ax, path: str) -> str:
+    import matplotlib.pyplot as plt
+
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 def run(args) -> int:
     _validate(args)

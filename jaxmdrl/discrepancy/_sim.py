@@ -182,6 +182,11 @@ class Simulator:
         dtf = self.dt
         has_sat = I["actuator_saturation"][0].size > 0
 
+        def per_target(theta, effect, default):
+            """``default`` [nu or nv] with the entries of ``effect``'s targets set from theta."""
+            ii, targets = I[effect]
+            return default.at[targets].set(theta[ii]) if ii.size else default
+
         def edit(theta):
             mm = mx
             ii, dd = I["viscous_damping"]
@@ -198,14 +203,8 @@ class Simulator:
             ii, qq = I["gravity_offset"]
             if ii.size:
                 mm = mm.replace(qpos0=mm.qpos0.at[qq].add(theta[ii]))
-            kappa = jnp.ones(nu)
-            ii, aa = I["actuator_gain"]
-            if ii.size:
-                kappa = kappa.at[aa].set(theta[ii])
-            bias = jnp.zeros(nu)
-            ii, aa = I["actuator_bias"]
-            if ii.size:
-                bias = bias.at[aa].set(theta[ii])
+            kappa = per_target(theta, "actuator_gain", jnp.ones(nu))
+            bias = per_target(theta, "actuator_bias", jnp.zeros(nu))
             gp = mm.actuator_gainprm.at[:, 0].set(mm.actuator_gainprm[:, 0] * kappa)
             bp = mm.actuator_biasprm.at[:, :3].set(mm.actuator_biasprm[:, :3] * kappa[:, None])
             bp = bp.at[:, 0].add(kappa * jnp.asarray(gain0) * bias)
@@ -213,23 +212,10 @@ class Simulator:
             return mm
 
         def ctrl_params(theta):
-            delay = jnp.zeros(nu)
-            ii, aa = I["control_delay"]
-            if ii.size:
-                delay = delay.at[aa].set(theta[ii])
-            dz = jnp.zeros(nu)
-            ii, aa = I["actuator_deadzone"]
-            if ii.size:
-                dz = dz.at[aa].set(theta[ii])
-            sat = jnp.full(nu, jnp.inf)
-            ii, aa = I["actuator_saturation"]
-            if ii.size:
-                sat = sat.at[aa].set(theta[ii])
-            fric = jnp.zeros(nv)
-            ii, dd = I["coulomb_friction"]
-            if ii.size:
-                fric = fric.at[dd].set(theta[ii])
-            return delay, dz, sat, fric
+            return (per_target(theta, "control_delay", jnp.zeros(nu)),
+                    per_target(theta, "actuator_deadzone", jnp.zeros(nu)),
+                    per_target(theta, "actuator_saturation", jnp.full(nu, jnp.inf)),
+                    per_target(theta, "coulomb_friction", jnp.zeros(nv)))
 
         tk = (jnp.arange(L + H + 1) - L) * dtf  # knots of the control integral
 
