@@ -17,6 +17,7 @@ them all. Each process must call the mapped function with the same global inputs
 
 from __future__ import annotations
 
+import os
 from typing import Callable
 
 import jax
@@ -27,6 +28,27 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxmdrl.utils import check
 
 BATCH_AXIS = "batch"
+
+
+def request_cpu_devices(n: int | None = None) -> bool:
+    """Ask XLA for ``n`` CPU devices (default: one per core) so that :func:`batch_map`
+    can spread a batch over a multi-core CPU (each device runs on its own thread).
+
+    Works only before JAX has started its backends (call it first thing in a command);
+    it changes nothing when ``XLA_FLAGS`` already sets the count, when the backends are
+    already up, or on a machine with one core. Returns True when the request took effect.
+    """
+    from jax._src import xla_bridge  # the one place that knows whether backends started
+
+    if n is None:  # the cores this process may run on (taskset, cgroups), else all
+        n = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count() or 1)
+    n = int(n)
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n <= 1 or "xla_force_host_platform_device_count" in flags or xla_bridge._backends:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return True
 
 
 def batch_mesh(devices: str | int | list = "auto") -> Mesh | None:

@@ -84,3 +84,29 @@ def test_single_device_is_plain_jit():
     x = jnp.arange(6.0)
     np.testing.assert_allclose(np.asarray(batch_map(f, "one")(x)), 2 * np.sin(np.arange(6.0)),
                                rtol=1e-6)
+
+
+REQUEST = textwrap.dedent(
+    """
+    from jaxmdrl import parallel
+    took = parallel.request_cpu_devices(3)        # before JAX starts: takes effect
+    import jax
+    n = len(jax.devices())
+    again = parallel.request_cpu_devices(5)       # backends up: refused, count unchanged
+    print(took, n, again, len(jax.devices()))
+    """
+)
+
+
+def test_request_cpu_devices_only_before_jax_starts():
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", REQUEST], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split() == ["True", "3", "False", "3"], proc.stdout
+    # a count the user set in XLA_FLAGS wins
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    proc = subprocess.run([sys.executable, "-c", REQUEST], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.stdout.split() == ["False", "2", "False", "2"], proc.stdout + proc.stderr[-2000:]

@@ -34,6 +34,9 @@ def add_arguments(p):
                         "(x-y descriptor; 16384 evaluations give about 235 gaits). The "
                         "planner keeps 0.15 m of clearance from the virtual obstacles")
     p.add_argument("--chunk", type=int, default=5, help="actions per compiled call")
+    p.add_argument("--devices", default="auto",
+                   help="split the replicates over devices: auto (every GPU, or one CPU "
+                        "device per core) or 1")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results (CONTRACTS.md) here")
     p.add_argument("--plot", default=None, help="write a PNG of the trajectories here")
@@ -72,6 +75,11 @@ def run(args) -> int:
     check(args.simulations >= 1, "--simulations must be >= 1")
     check(args.max_actions >= 1, "--max-actions must be >= 1")
     check(args.chunk >= 1, "--chunk must be >= 1")
+    check(args.devices in ("auto", "1"), f"--devices must be auto or 1, not {args.devices!r}")
+    from jaxmdrl import parallel
+
+    if args.devices == "auto":
+        parallel.request_cpu_devices()      # before JAX starts: replicates use every core
     import jax
     import jax.numpy as jnp
     from tqdm import tqdm
@@ -89,10 +97,13 @@ def run(args) -> int:
     goal_keys = jnp.concatenate([jax.random.split(key_goals, R)] * 3)  # same goals per method
     state = jax.jit(jax.vmap(lambda k, m: rte.init(k, world, rep, config, m)))(goal_keys, methods)
 
-    @jax.jit
+    run_chunks = parallel.batch_map(
+        jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config)),
+        "auto" if args.devices == "auto" else "one")
+
     def chunk(key, st):
         keys = jax.random.split(key, 3 * R * args.chunk).reshape(3 * R, args.chunk)
-        return jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config))(keys, st)
+        return run_chunks(keys, st)
 
     total = config.max_steps
     bar = tqdm(total=3 * R * config.num_goals, desc="goals done", unit="goal")

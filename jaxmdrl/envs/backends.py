@@ -76,6 +76,8 @@ class RolloutSpec:
       edit_fields: names of the ``MjModel`` fields ``edit_fn`` reads and writes.
       qpos0, qvel0: initial state [nq], [nv]; default the model's ``qpos0`` and zeros.
       chunk: native backend: rollouts per ``mujoco.rollout`` call (bounds host memory).
+      unroll: MJX backend: physics steps per ``lax.scan`` iteration (``mjx-testspeed
+        --unroll``); changes speed and compile time only, not the result.
     """
 
     model: mujoco.MjModel
@@ -88,6 +90,7 @@ class RolloutSpec:
     qpos0: np.ndarray | None = None
     qvel0: np.ndarray | None = None
     chunk: int = 256
+    unroll: int = 1
     _cache: dict = _field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -242,7 +245,8 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
 
         feats0 = jax.eval_shape(lambda: spec.feature_fn(d.qpos, d.qvel, d.sensordata))
         acc0 = _reduce_init(spec, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), feats0))
-        (_, acc), _ = jax.lax.scan(body, (d, acc0), jnp.arange(spec.nstep, dtype=jnp.int32))
+        (_, acc), _ = jax.lax.scan(body, (d, acc0), jnp.arange(spec.nstep, dtype=jnp.int32),
+                                   unroll=spec.unroll)
         return _reduce_finish(spec, acc)
 
     fn = jax.vmap(one, in_axes=(0, 0 if batch_edit else None))

@@ -91,6 +91,9 @@ class HexapodConfig:
       solver_iterations, ls_iterations: override the XML's Newton solver and line-search
         iteration counts (None: the XML's 4 and 6, the stable, backend-consistent choice).
       torso_contact: keep the torso-floor contact pair (False only for speed studies).
+      torso_condim: contact dimensionality of the torso-floor pair (None: the XML's 3;
+        1 = frictionless belly, a speed study).
+      unroll: MJX physics steps per scan iteration (speed only; see ``RolloutSpec``).
     """
 
     episode_s: float = static_field(default=5.0)
@@ -99,6 +102,8 @@ class HexapodConfig:
     solver_iterations: int | None = static_field(default=None)
     ls_iterations: int | None = static_field(default=None)
     torso_contact: bool = static_field(default=True)
+    torso_condim: int | None = static_field(default=None)
+    unroll: int = static_field(default=1)
 
     @property
     def nstep(self) -> int:
@@ -114,6 +119,9 @@ def config_model(config: "HexapodConfig") -> mujoco.MjModel:
         spec = mujoco.MjSpec.from_file(XML_PATH)
         spec.delete([p for p in spec.pairs if p.name == "torso"][0])
         m = spec.compile()
+    if config.torso_condim is not None and config.torso_contact:
+        pair = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, "torso")
+        m.pair_dim[pair] = int(config.torso_condim)
     if config.solver_iterations is not None:
         m.opt.iterations = int(config.solver_iterations)
     if config.ls_iterations is not None:
@@ -364,7 +372,8 @@ def rollout_spec(config: HexapodConfig = HexapodConfig()) -> _backends.RolloutSp
     qpos0[2] = STAND_HEIGHT
     return _backends.RolloutSpec(model=m, nstep=config.nstep, ctrl_fn=_ctrl_fn,
                                  feature_fn=feature_fn, reductions=reductions,
-                                 edit_fn=apply_damage, edit_fields=EDIT_FIELDS, qpos0=qpos0)
+                                 edit_fn=apply_damage, edit_fields=EDIT_FIELDS, qpos0=qpos0,
+                                 unroll=config.unroll)
 
 
 def _outcome(config: HexapodConfig, s: dict, damage: Damage) -> HexapodOutcome:
