@@ -1,19 +1,43 @@
 """The discrepancy workflow on the hexapod (24 dofs, free-floating torso, intermittent foot
 contacts): data generated with NATIVE MuJoCo from an edited copy of
-jaxmdrl/envs/assets/hexapod.xml (whatever its servo gains are at test time), with sensor
-noise; the workflow runs on the unedited model.
+jaxmdrl/envs/assets/hexapod.xml (whatever its servo gains are at test time); the workflow
+runs on the unedited model.
 
 Small data (6 trajectories x 60 samples, one 32-segment chunk each for training and
-held-out, a few candidates) so that the test is one MJX compile (~40 s CPU) plus a few
-seconds; bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and
-viscous_damping at full size.
+held-out, a few candidates) so that the file is one MJX compile (~40 s CPU) plus a few
+seconds per case; bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and
+viscous_damping at full size, and ``--floors`` measures the floors quoted below.
 
-Criterion. On this robot a 1 mm error of the measured torso height changes the next
-samples a lot (stiff foot contacts), so even a replay with the exact hidden value (the
-oracle) leaves most of the held-out gap: no model can shrink it by 80 %. The test
-checks what the data can show: the effect is named with its target (as a claimed or a
-partial effect), its value is within 20 %, and the named effect closes >= 80 % of the
-REDUCIBLE gap, (gap_before - gap_after) / (gap_before - gap_oracle).
+Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
+
+1. Noise-free samples: the issue's criterion as it stands -- verdict "explained", effect
+   and target right, value within 20 %, held-out multi-step gap shrunk by >= 80 %. This
+   checks the workflow and the MJX-vs-native floor (the oracle, i.e. the replay with the
+   hidden value, leaves 0.8 % of the gap: 0.0012 of 0.154).
+2. Sensor noise 1e-3 on qpos, 1e-2 on qvel (encoder quantisation of the MX-28, 0.088 deg
+   = 1.5e-3 rad, has sd 4.4e-4 rad, and its finite-difference velocity at 33 Hz
+   ~0.02 rad/s; motion capture jitter 0.1-0.5 mm): there the 80 % shrink is out of reach
+   for ANY model, so the test checks the reducible part. Measured on this case (H = 10,
+   held-out RMS of the scaled residual, gap_before 0.182):
+
+   - oracle with noisy data: 0.160 (12 % shrink);
+   - noise on the targets only (exact start states): 0.041 -- the sensor noise of the
+     compared samples alone caps the shrink at 74 %;
+   - noise on the start states only: 0.155; with 0.1x the noise (0.1 mm, 1e-3 m/s):
+     0.061, still 40 % of the gap;
+   - the sensitivity is the robot's, not MJX's: in native MuJoCo a 1e-5 m change of the
+     torso height changes the scaled 10-sample replay by 4e-4, a 1e-4 m change by 0.04-0.07
+     (foot contacts switch), the same with 50 solver iterations instead of 4;
+   - best single channel (the knee-0 angle itself): the oracle leaves 28 % of its gap,
+     so no channel weighting reaches 80 % either; a longer horizon is worse (H = 20:
+     the noise-free oracle already leaves 9 %, chaos);
+   - start-state estimates from the samples around it (local polynomial fits of positions
+     and velocities) make it worse: at 33 Hz the servo (pole at kv/armature ~ 200 /s)
+     and the contacts are not smooth over a few samples.
+
+   The test checks what the data can show: the effect is named with its target (claimed
+   or partial), its value is within 20 %, and it closes >= 80 % of the REDUCIBLE gap,
+   (gap_before - gap_after) / (gap_before - gap_oracle).
 """
 
 from __future__ import annotations
@@ -22,38 +46,61 @@ import os
 
 import mujoco
 import numpy as np
+import pytest
 
 from jaxmdrl import discrepancy as dc
 from jaxmdrl.discrepancy._workflow import _heldout_errors
 
 HEXAPOD = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets", "hexapod.xml")
+EFFECT = ("actuator_gain", "actuator:knee0", 0.5)
+# the effects a weak servo is confounded with (B.6), to keep the search small
+CFG = dc.DiscrepancyConfig(max_train_segments=32, max_held_segments=32, max_candidates=12,
+                           top_m=1, max_effects=1, fit_iters=4, line_evals=8, gp=False,
+                           effects=("actuator_gain", "armature", "body_mass",
+                                    "coulomb_friction", "viscous_damping"))
 
 
-def test_hexapod_hidden_actuator_gain_is_named():
-    m = mujoco.MjModel.from_xml_path(HEXAPOD)
+@pytest.fixture(scope="module")
+def hexapod():
+    return mujoco.MjModel.from_xml_path(HEXAPOD)
+
+
+def _run(m, noise: bool):
     N = 6
-    effect = ("actuator_gain", "actuator:knee0", 0.5)
-    data = dc.synthesize(HEXAPOD, [effect], N=N, T=60, dt=0.03, seed=3, settle_s=0.5,
+    kw = {} if noise else dict(qpos_noise=0.0, qvel_noise=0.0)
+    data = dc.synthesize(HEXAPOD, [EFFECT], N=N, T=60, dt=0.03, seed=3, settle_s=0.5,
                          amplitude=0.5, qpos_init=np.repeat(m.qpos0[None], N, 0),
-                         qvel_init=np.zeros((N, m.nv)))
-    meas = dc.validate(data, m)
-    # the effects a weak servo is confounded with (B.6), to keep the search small
-    cfg = dc.DiscrepancyConfig(max_train_segments=32, max_held_segments=32, max_candidates=12,
-                               top_m=1, max_effects=1, fit_iters=4, line_evals=8, gp=False,
-                               effects=("actuator_gain", "armature", "body_mass",
-                                        "coulomb_friction", "viscous_damping"))
-    res = dc.analyse(m, meas, cfg)
-    rep = res.report
-    assert rep["verdict"] in ("explained", "unexplained"), rep["rounds"]
-    named = {(e["name"], e["target"]): e for e in rep["effects"] + rep["partial_effects"]}
-    assert list(named) == [effect[:2]], rep["rounds"]
-    e = named[effect[:2]]
-    assert abs(e["value"] - effect[2]) <= 0.2 * effect[2], e
-    assert e["interval"][0] <= e["value"] <= e["interval"][1]
+                         qvel_init=np.zeros((N, m.nv)), **kw)
+    res = dc.analyse(m, dc.validate(data, m), CFG)
     # the oracle: the held-out replay with the hidden value
     th = res.extras["theta0"].copy()
-    th[res.lib.find(*effect[:2]).index] = effect[2]
-    gap_oracle = float(np.sqrt(np.mean(_heldout_errors(res.extras["sim"], th, res.extras["he_chunks"])[0])))
+    th[res.lib.find(*EFFECT[:2]).index] = EFFECT[2]
+    e, _ = _heldout_errors(res.extras["sim"], th, res.extras["he_chunks"])
+    return res.report, float(np.sqrt(np.mean(e)))
+
+
+def _check_named(rep):
+    named = {(e["name"], e["target"]): e for e in rep["effects"] + rep["partial_effects"]}
+    assert list(named) == [EFFECT[:2]], rep["rounds"]
+    e = named[EFFECT[:2]]
+    assert abs(e["value"] - EFFECT[2]) <= 0.2 * EFFECT[2], e
+    assert e["interval"][0] <= e["value"] <= e["interval"][1]
+
+
+def test_hexapod_hidden_actuator_gain_noise_free_meets_the_issue_criterion(hexapod):
+    rep, gap_oracle = _run(hexapod, noise=False)
+    assert rep["verdict"] == "explained", rep["rounds"]
+    assert rep["partial_effects"] == []
+    _check_named(rep)
+    assert rep["gap_after"] <= 0.2 * rep["gap_before"], (rep["gap_before"], rep["gap_after"])
+    # MJX (float32) vs native MuJoCo (float64) on the same edited model: a small floor
+    assert gap_oracle <= 0.05 * rep["gap_before"], (gap_oracle, rep["gap_before"])
+
+
+def test_hexapod_hidden_actuator_gain_with_sensor_noise_is_named(hexapod):
+    rep, gap_oracle = _run(hexapod, noise=True)
+    assert rep["verdict"] in ("explained", "unexplained"), rep["rounds"]
+    _check_named(rep)
     after = rep["gap_after"] if rep["verdict"] == "explained" else rep["gap_partial"]
     assert gap_oracle < rep["gap_before"]
     assert rep["gap_before"] - after >= 0.8 * (rep["gap_before"] - gap_oracle), (
