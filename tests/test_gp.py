@@ -226,6 +226,7 @@ def test_gradients_wrt_inputs_match_closed_form(x64):
 
 
 # --------------------------------------------------------------------------- fitting
+@pytest.mark.x64
 def test_fit_reaches_sklearn_log_marginal_likelihood(x64, allow_key_reuse):
     rng = np.random.default_rng(7)
     X = rng.uniform(-3, 3, (40, 3))
@@ -257,12 +258,10 @@ def test_fit_multi_output_matches_independent_fits(x64):
         p_e = gp.init_params(gp.SquaredExpARD.create(3), gp.ConstantMean.create(1), 1, noise=0.1)
         alone, info_e = fit(jax.random.key(1), p_e, gp.data_from_arrays(X, Y[:, e:e + 1], 48),
                             config)
-        # both stop at the optimum up to L-BFGS's stopping rule (line search stalls)
-        np.testing.assert_allclose(info.lml[e], info_e.lml[0], rtol=1e-4)
+        np.testing.assert_allclose(info.lml[e], info_e.lml[0], rtol=1e-6)
         np.testing.assert_allclose(joint.kernel.log_lengthscale[e],
-                                   alone.kernel.log_lengthscale[0], atol=1e-2)
-        # (the constant mean is not compared: the LML is nearly flat along it when a long
-        # length-scale lets the signal variance absorb an offset)
+                                   alone.kernel.log_lengthscale[0], atol=1e-3)
+        np.testing.assert_allclose(joint.mean.value[e], alone.mean.value[0], atol=1e-3)
 
 
 def test_fit_float32_stays_finite_on_a_near_noiseless_function():

@@ -19,7 +19,8 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
     """Minimise ``fun(pytree) -> scalar`` from ``x0``.
 
     Stops after ``max_steps`` iterations, when the gradient norm is below ``tol``, or when
-    a line search finds no decrease. Returns ``(x, f(x), steps)``.
+    a line search finds no decrease along steepest descent (one that fails along the
+    quasi-Newton direction restarts the memory and tries steepest descent first). Returns ``(x, f(x), steps)``.
     """
     flat0, unravel = ravel_pytree(x0)
     dtype = flat0.dtype
@@ -89,9 +90,13 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
         S = jnp.where(store, c["S"].at[head].set(s), c["S"])
         Y = jnp.where(store, c["Y"].at[head].set(y), c["Y"])
         rho = jnp.where(store, c["rho"].at[head].set(1.0 / jnp.where(store, sy, 1.0)), c["rho"])
-        stop = (~ok) | (jnp.linalg.norm(g_new) < tol)
+        # a failed line search along the quasi-Newton direction drops the memory and tries
+        # steepest descent next; only a failed steepest-descent step ends the run
+        retry = ~ok & ~first & (c["k"] > 0) & ~bad
+        stop = (~ok & ~retry) | (jnp.linalg.norm(g_new) < tol)
+        k_new = jnp.where(store, jnp.minimum(c["k"] + 1, m), c["k"])
         return {"x": x_new, "f": f_new, "g": g_new, "S": S, "Y": Y, "rho": rho,
-                "k": jnp.where(store, jnp.minimum(c["k"] + 1, m), c["k"]),
+                "k": jnp.where(retry, 0, k_new),
                 "head": jnp.where(store, (head + 1) % m, head), "i": c["i"] + 1, "stop": stop}
 
     # Iteration 0 evaluates f and its gradient at x0 (f = inf, g = 0 make its "step" a
