@@ -101,23 +101,42 @@ def run(args) -> int:
         jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config)),
         "auto" if args.devices == "auto" else "one")
 
-    def chunk(key, st):
-        keys = jax.random.split(key, 3 * R * args.chunk).reshape(3 * R, args.chunk)
-        return run_chunks(keys, st)
+    n_dev = parallel.num_shards(parallel.batch_mesh("auto" if args.devices == "auto" else "one"))
+
+    def bucket(n):
+        """Batch size for n unfinished replicates: a power of two >= n (and >= devices)."""
+        return min(3 * R, max(n_dev, 1 << max(int(n) - 1, 0).bit_length()))
+
+    def chunk(i, st, active):
+        """One compiled call of ``--chunk`` actions for the replicates ``active`` only (the
+        finished ones would be carried unchanged at full cost): they are gathered into a
+        power-of-two batch (a few compiles in all), padded by repeating the last one, run
+        with their own keys and written back."""
+        keys = jax.random.split(jax.random.fold_in(key_run, i),
+                                3 * R * args.chunk).reshape(3 * R, args.chunk)
+        if len(active) == 3 * R:
+            return run_chunks(keys, st)
+        idx = np.concatenate([active, np.full(bucket(len(active)) - len(active), active[-1])])
+        sub = run_chunks(keys[idx], jax.tree.map(lambda x: x[idx], st))
+        return jax.tree.map(lambda x, y: x.at[idx].set(y), st, sub)
 
     total = config.max_steps
     bar = tqdm(total=3 * R * config.num_goals, desc="goals done", unit="goal")
     i, done_goals = 0, 0
+    active = np.arange(3 * R)
     while True:
-        state = chunk(jax.random.fold_in(key_run, i), state)
+        state = chunk(i, state, active)
         i += 1
         gi = np.asarray(state.goal_index)
         now = int(np.where(np.asarray(state.crashed), config.num_goals, gi).clip(
             0, config.num_goals).sum())
         bar.update(now - done_goals)
         done_goals = now
-        if bool(np.all(np.asarray(state.done))) or i * args.chunk >= total:
+        unfinished = np.flatnonzero(~np.asarray(state.done))
+        if len(unfinished) == 0 or i * args.chunk >= total:
             break
+        if bucket(len(unfinished)) <= len(active) // 2 or len(active) < 3 * R:
+            active = unfinished       # shrink the batch once it would halve
     bar.close()
     wall = time.perf_counter() - t_start
 
