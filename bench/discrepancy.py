@@ -16,6 +16,17 @@ a lot, so even the oracle closes only a small part of the gap and the 80 % shrin
 of reach for any model; there the row ``pass_reducible`` (named right, within 20 %,
 reducible_closed >= 80 %) says whether the workflow found what the data can show.
 
+The workflow is told the sensor noise (``DiscrepancyConfig.sensor_noise``, as a user
+states the encoder / motion-capture precision), so it also estimates the NOISE FLOOR of the
+held-out gap under the corrected model (parametric bootstrap, ``jaxmdrl/discrepancy/
+_floor.py``) and can say "explained" when the corrected model is at that floor and beats
+the nominal one on the same held-out segments (paired test). ``pass_floor`` (named right,
+within 20 %, verdict explained, remaining gap at the floor) is that criterion; ``pass``
+stays the issue's literal one (>= 80 % raw shrink), which no model meets on the noisy
+hexapod. ``--noise 0 0`` runs the cases on noise-free samples; ``--floors`` prints the
+oracle gap split into its sources (noise on the compared samples, on the start states,
+MJX vs native, horizon) for each case instead of running the workflow.
+
 Rows: per case ``pass`` (1/0, higher is better) with the details as extra keys, and
 ``wall_s``/``cpu_s`` of the workflow; the first case of each model carries the compile
 time (``compile_s`` = first run - a repeat of the same case). There is no peer that
@@ -23,6 +34,7 @@ names effects (MuJoCo's ``mujoco.sysid`` only fits declared parameters), so
 ``peer`` is null.
 
     python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot[,hexapod]]
+                                [--noise QPOS QVEL] [--floors [--horizons 5,10,20]]
 """
 
 from __future__ import annotations
@@ -121,6 +133,57 @@ def judge_reducible(rep, effects, gap_or) -> tuple[bool, float, str]:
     return bool(ok and frac >= 0.8), float(frac), ", ".join(notes)
 
 
+def judge_floor(rep, effects) -> bool:
+    """Named right, within 20 %, verdict "explained" and the corrected model's held-out
+    gap at the noise floor (the workflow's floor criterion, see module doc)."""
+    fl = rep.get("noise_floor")
+    found = {(e["name"], e["target"]): e["value"] for e in rep["effects"]}
+    ok = rep["verdict"] == "explained" and fl is not None and fl["after_at_floor"] \
+        and len(found) == len(effects)
+    for name, target, value in effects:
+        v = found.get((name, target))
+        ok &= v is not None and abs(v - value) <= 0.2 * abs(value)
+    return bool(ok)
+
+
+def floors(name, effects, spec, xml, N, T, seed, noise, horizons, S=None):
+    """The oracle gap of one case split into its sources: (start states, compared
+    samples) each noisy or exact, per horizon. Returns rows (source, H, gap_before,
+    gap_oracle)."""
+    from jaxmdrl.discrepancy import _data, _effects, _sim
+    from jaxmdrl.discrepancy._workflow import _heldout_errors
+
+    m = mujoco.MjModel.from_xml_string(xml)
+    data = synth(name, effects, spec["dt"], N, T, seed, xml, noise)
+    noisy = dc.validate(data, m)
+    clean = dc.validate(dict(data, qpos=data["clean_qpos"], qvel=data["clean_qvel"]), m)
+    lib = _effects.build_library(m, ctrl_abs_max=np.abs(noisy.ctrl).max(axis=(0, 1)))
+    _, held = _data.split(N, 0.3, 0)
+    cfg = dc.DiscrepancyConfig(**spec.get("config", {}))
+    S = cfg.S or (128 if m.nv <= 8 else 32)
+    th0 = lib.theta0.copy()
+    tho = th0.copy()
+    for e in effects:
+        tho[lib.find(*e[:2]).index] = e[2]
+    out = []
+    for H in horizons:
+        sim = _sim.get_simulator(m, lib, _sim.SimConfig(n_sub=noisy.n_sub, H=H, L=cfg.L, S=S), noisy.dt)
+        w, eps = _data.channel_scales(noisy, H)
+        for label, init, tgt in (("noisy starts, noisy samples", noisy, noisy),
+                                 ("exact starts, exact samples (MJX vs native)", clean, clean),
+                                 ("exact starts, noisy samples", clean, noisy),
+                                 ("noisy starts, exact samples", noisy, clean)):
+            a = _data.segments(init, held, H, cfg.L, S, cfg.max_held_segments, w, eps)
+            b = _data.segments(tgt, held, H, cfg.L, S, cfg.max_held_segments, w, eps)
+            chunks = []
+            for ca, cb in zip(a, b):
+                c = dict(cb, qpos0=ca["qpos0"], qvel0=ca["qvel0"])
+                chunks.append((c, _data.device_chunk(c)))
+            gb, go = (float(np.sqrt(np.mean(_heldout_errors(sim, th, chunks)[0]))) for th in (th0, tho))
+            out.append((label, H, gb, go))
+    return out
+
+
 def judge(rep, effects) -> tuple[bool, str]:
     if effects == []:
         return rep["verdict"] == "no_discrepancy", rep["verdict"]
@@ -149,12 +212,12 @@ def judge(rep, effects) -> tuple[bool, str]:
     return bool(ok), ", ".join(notes)
 
 
-def synth(name, effects, dt, N, T, seed, xml):
+def synth(name, effects, dt, N, T, seed, xml, noise=(1e-3, 1e-2)):
     """Native-MuJoCo data from ``xml`` (the model text read once per model, so that an
     edit of the file during the run cannot make data and model disagree)."""
-    kw = {}
+    kw = dict(qpos_noise=noise[0], qvel_noise=noise[1])
     if name == "hexapod":
-        kw = dict(settle_s=0.5, amplitude=0.5)
+        kw.update(settle_s=0.5, amplitude=0.5)
         m0 = mujoco.MjModel.from_xml_string(xml)
         kw["qpos_init"] = np.repeat(m0.qpos0[None], N, 0)
         kw["qvel_init"] = np.zeros((N, m0.nv))
@@ -173,7 +236,16 @@ def main():
                    help="comma list of case indices to run (in this order), e.g. 2,3,1,0")
     p.add_argument("--trajectories", type=int, default=20)
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--noise", type=float, nargs=2, default=(1e-3, 1e-2), metavar=("QPOS", "QVEL"),
+                   help="sensor noise sd of the synthetic data, also stated to the workflow "
+                        "(0 0: noise-free samples, no floor estimate)")
+    p.add_argument("--floors", action="store_true",
+                   help="print the oracle gap split into its sources instead of running the workflow")
+    p.add_argument("--horizons", default="10", help="--floors: comma list of horizons H")
     args = p.parse_args()
+    noise = tuple(args.noise)
+    stated = None if max(noise) == 0 else noise
+    tag = "" if stated else " [noise-free]"
     rec = Recorder("discrepancy", args.quick, peers=("mujoco", "mujoco-mjx"))
     matrix = []
     for name in args.models.split(","):
@@ -191,10 +263,22 @@ def main():
         first = True
         for i in idx:
             effects = spec["cases"][i]
+            if args.floors:
+                if not effects or isinstance(effects, str):
+                    continue
+                label = "+".join(f"{e[0]}:{e[1]}={e[2]:g}" for e in effects)
+                for src, H, gb, go in floors(name, effects, spec, xml, spec.get("N", args.trajectories),
+                                             args.steps, 1 + i, noise,
+                                             [int(h) for h in args.horizons.split(",")]):
+                    rec.row(f"{name}/{label}/floor H={H}: {src}", "oracle_shrink", "higher",
+                            1 - go / gb, gap_before=gb, gap_oracle=go)
+                    print(f"    {name}/{label} H={H} {src:<45} gap_before {gb:.4f} oracle {go:.4f} "
+                          f"(shrink {1 - go / gb:.0%})", flush=True)
+                continue
             data = synth(name, effects, spec["dt"], spec.get("N", args.trajectories), args.steps,
-                         seed=1 + i, xml=xml)
+                         seed=1 + i, xml=xml, noise=noise)
             meas = dc.validate(data, m)
-            cfg = dc.DiscrepancyConfig(**spec.get("config", {}))
+            cfg = dc.DiscrepancyConfig(**spec.get("config", {}), sensor_noise=stated)
             t0, c0 = time.perf_counter(), time.process_time()
             res = dc.analyse(m, meas, cfg)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -208,6 +292,16 @@ def main():
             ok, note = judge(res.report, effects)
             gap_or = oracle_gap(res, effects)
             extra = {}
+            fl = res.report.get("noise_floor")
+            if fl is not None:
+                pi = fl.get("paired_improvement") or {}
+                extra.update(gap_floor=fl["gap_floor"], after_at_floor=float(fl["after_at_floor"]),
+                             paired_p=pi.get("p_value"))
+                if effects and not isinstance(effects, str):
+                    extra["pass_floor"] = float(judge_floor(res.report, effects))
+                    note += (f", floor {fl['gap_floor']:.4f} (after at floor: {fl['after_at_floor']}, "
+                             f"paired p {pi.get('p_value', float('nan')):.2g}) "
+                             f"[floor: {'PASS' if extra['pass_floor'] else 'FAIL'}]")
             if gap_or is not None:
                 ok_red, frac, named = judge_reducible(res.report, effects, gap_or)
                 extra = dict(gap_oracle=gap_or, reducible_closed=frac, pass_reducible=float(ok_red))
@@ -216,21 +310,26 @@ def main():
                          f" [reducible: {'PASS' if ok_red else 'FAIL'}]")
             label = "clean" if effects == [] else effects if isinstance(effects, str) else \
                 "+".join(f"{e[0]}:{e[1]}={e[2]:g}" for e in effects)
-            case = f"{name}/{label}"
+            case = f"{name}/{label}{tag}"
             rec.row(case, "pass", "higher", float(ok), compile_s=compile_s, note=note,
                     verdict=res.report["verdict"], gap_before=res.report["gap_before"],
                     gap_after=res.report["gap_after"], wall_s=wall, cpu_s=cpu, **extra)
             matrix.append((case, ok, note, wall))
             print(f"    {'PASS' if ok else 'FAIL'} {case}: {note} ({wall:.1f} s)", flush=True)
-        if name == "cartpole":
+        if name == "cartpole" and not args.floors:
             # the timing acceptance: 20 trajectories x 200 steps, whole workflow
             data = synth(name, [("coulomb_friction", "joint:slider", 0.8)], spec["dt"], 20, 200,
-                         seed=99, xml=xml)
+                         seed=99, xml=xml, noise=noise)
             meas = dc.validate(data, m)
             t0, c0 = time.perf_counter(), time.process_time()
             dc.analyse(m, meas)
             rec.row("cartpole/workflow-20x200 (compiled)", "wall_s", "lower",
                     time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+            if stated:
+                t0, c0 = time.perf_counter(), time.process_time()
+                dc.analyse(m, meas, dc.DiscrepancyConfig(sensor_noise=stated))
+                rec.row("cartpole/workflow-20x200 + noise floor (compiled)", "wall_s", "lower",
+                        time.perf_counter() - t0, cpu_s=time.process_time() - c0)
     n_ok = sum(ok for _, ok, _, _ in matrix)
     print(f"\npass matrix: {n_ok}/{len(matrix)}")
     for case, ok, note, wall in matrix:

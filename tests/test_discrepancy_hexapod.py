@@ -42,6 +42,7 @@ Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import mujoco
@@ -66,12 +67,17 @@ def hexapod():
 
 
 def _run(m, noise: bool):
-    N = 6
+    # noisy case: more held-out data (5 held-out trajectories, ~55 blocks of H samples)
+    # for the paired test; the fits still use 32 training segments
+    N, T = (16, 120) if noise else (6, 60)
     kw = {} if noise else dict(qpos_noise=0.0, qvel_noise=0.0)
-    data = dc.synthesize(HEXAPOD, [EFFECT], N=N, T=60, dt=0.03, seed=3, settle_s=0.5,
+    data = dc.synthesize(HEXAPOD, [EFFECT], N=N, T=T, dt=0.03, seed=3, settle_s=0.5,
                          amplitude=0.5, qpos_init=np.repeat(m.qpos0[None], N, 0),
                          qvel_init=np.zeros((N, m.nv)), **kw)
-    res = dc.analyse(m, dc.validate(data, m), CFG)
+    cfg = dataclasses.replace(CFG, max_held_segments=64, sensor_noise=(1e-3, 1e-2),
+                              floor_replicates=4, max_candidates=8) if noise else \
+        dataclasses.replace(CFG, max_candidates=6)
+    res = dc.analyse(m, dc.validate(data, m), cfg)
     # the oracle: the held-out replay with the hidden value
     th = res.extras["theta0"].copy()
     th[res.lib.find(*EFFECT[:2]).index] = EFFECT[2]
@@ -97,11 +103,21 @@ def test_hexapod_hidden_actuator_gain_noise_free_meets_the_issue_criterion(hexap
     assert gap_oracle <= 0.05 * rep["gap_before"], (gap_oracle, rep["gap_before"])
 
 
-def test_hexapod_hidden_actuator_gain_with_sensor_noise_is_named(hexapod):
+def test_hexapod_hidden_actuator_gain_with_sensor_noise_is_explained_at_the_noise_floor(hexapod):
     rep, gap_oracle = _run(hexapod, noise=True)
-    assert rep["verdict"] in ("explained", "unexplained"), rep["rounds"]
+    fl = rep["noise_floor"]
+    assert rep["verdict"] == "explained", (rep["rounds"], fl)
     _check_named(rep)
-    after = rep["gap_after"] if rep["verdict"] == "explained" else rep["gap_partial"]
+    # the corrected model's remaining gap is what the stated noise leaves under it, and it
+    # beats the nominal model on the same held-out segments (Bonferroni over the fits)
+    assert fl["after_at_floor"], fl
+    pi = fl["paired_improvement"]
+    assert pi["blocks"] >= 40 and pi["p_value"] < 0.01 / pi["candidates_compared"], pi
+    # the bootstrap floor (MJX data of the corrected model) predicts the oracle's gap on the
+    # native-MuJoCo data: inside the replicates' 95 % prediction interval, both sides
+    lo2 = 2 * fl["gap_floor"] ** 2 - fl["gap_floor_upper"] ** 2
+    assert lo2 <= gap_oracle ** 2 <= fl["gap_floor_upper"] ** 2, (gap_oracle, fl)
+    # and the reducible part of the gap is closed (the raw 80 % is out of reach, see top)
     assert gap_oracle < rep["gap_before"]
-    assert rep["gap_before"] - after >= 0.8 * (rep["gap_before"] - gap_oracle), (
-        rep["gap_before"], after, gap_oracle)
+    assert rep["gap_before"] - rep["gap_after"] >= 0.8 * (rep["gap_before"] - gap_oracle), (
+        rep["gap_before"], rep["gap_after"], gap_oracle)

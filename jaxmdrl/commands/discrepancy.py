@@ -34,6 +34,11 @@ def add_arguments(p) -> None:
                    help="--synthesize: sampling period in s (default: 2 model timesteps)")
     p.add_argument("--noise", type=float, nargs=2, default=(1e-3, 1e-2), metavar=("QPOS", "QVEL"),
                    help="--synthesize: sensor noise standard deviations")
+    p.add_argument("--sensor-noise", type=float, nargs=2, default=None, metavar=("QPOS", "QVEL"),
+                   help="standard deviations of the measurement noise of --data (qpos, qvel units): "
+                        "estimates the noise floor of the held-out gap (parametric bootstrap) and "
+                        "lets a correction at that floor count as explained; with --synthesize the "
+                        "--noise values are used")
     p.add_argument("--horizon", type=int, default=10, help="multi-step replay horizon H (samples)")
     p.add_argument("--max-delay-samples", type=int, default=5,
                    help="control history per segment (bounds the delay that can be found)")
@@ -101,8 +106,15 @@ def run(args) -> int:
         save_npz_atomic(os.path.join(args.out, "synthetic.npz"),
                         **{k: data[k] for k in ("qpos", "qvel", "ctrl", "dt")})
         meas = dc.validate(data, m, source="synthesized data")
+    if args.sensor_noise is not None:
+        check(min(args.sensor_noise) >= 0, f"--sensor-noise must be >= 0, got {args.sensor_noise}")
+    stated = tuple(args.sensor_noise) if args.sensor_noise is not None else \
+        (tuple(args.noise) if args.data is None else None)
+    if stated is not None and max(stated) == 0:
+        stated = None
     cfg = dc.DiscrepancyConfig(H=args.horizon, L=args.max_delay_samples,
-                               max_effects=args.max_effects, seed=args.seed, effects=only)
+                               max_effects=args.max_effects, seed=args.seed, effects=only,
+                               sensor_noise=stated)
     res = dc.analyse(m, meas, cfg, progress=None if args.no_progress else say)
     say("writing the report, the corrected model and the plots")
     paths = dc.write_outputs(res, meas, args.model, args.out, plots=not args.no_plots)
@@ -117,6 +129,10 @@ def run(args) -> int:
     if "gp" in rep:
         print(f"  a GP on the residual closes {rep['gp']['fraction_closed']:.0%} of the gap")
     print(f"held-out multi-step gap: {rep['gap_before']:.4g} -> {rep['gap_after']:.4g}")
+    if rep.get("noise_floor"):
+        fl = rep["noise_floor"]
+        print(f"  noise floor of that gap (stated sensor noise): {fl['gap_floor']:.4g}; "
+              f"corrected model at the floor: {fl['after_at_floor']}")
     print(f"report: {paths['report']}")
     if args.json:
         write_json_atomic(args.json, {

@@ -144,6 +144,13 @@ def segments(meas: Measured, traj: np.ndarray, H: int, L: int, S: int,
     total = len(traj) * starts_per
     stride = max(1, int(np.ceil(total / max_segments)))
     items = [(n, t) for n in traj for t in range(0, T - H, stride)]
+    return chunks_of(meas, items, H, L, S, w, eps, dtype)
+
+
+def chunks_of(meas: Measured, items: list, H: int, L: int, S: int, w: np.ndarray,
+              eps: np.ndarray, dtype=np.float32) -> list[dict]:
+    """Replay chunks (see :func:`segments`) of the segments ``items`` [(trajectory, start)]."""
+    T = meas.T
     chunks = []
     for c0 in range(0, len(items), S):
         part = items[c0:c0 + S]
@@ -153,7 +160,7 @@ def segments(meas: Measured, traj: np.ndarray, H: int, L: int, S: int,
         t_i = np.array([p[1] for p in part])
         win = t_i[:, None] + np.arange(-L, H)[None, :]
         win = np.clip(win, 0, T - 1)
-        tgt = t_i[:, None] + np.arange(1, H + 1)[None, :]
+        tgt = np.clip(t_i[:, None] + np.arange(1, H + 1)[None, :], 0, T - 1)
         chunk = {
             "qpos0": meas.qpos[n_i, t_i],
             "qvel0": meas.qvel[n_i, t_i],

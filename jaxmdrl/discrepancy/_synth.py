@@ -130,21 +130,31 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
                 u = np.sign(u) * np.maximum(np.abs(u) - edits.deadzone, 0.0)
                 d.ctrl[:] = u
                 mujoco.mj_step(m, d)
-    out = {
-        "qpos": qpos + rng.normal(0, qpos_noise, qpos.shape) * _qpos_noise_mask(m),
-        "qvel": qvel + rng.normal(0, qvel_noise, qvel.shape),
+    noisy_qpos, noisy_qvel = add_sensor_noise(rng, m, qpos, qvel, qpos_noise, qvel_noise)
+    return {
+        "qpos": noisy_qpos,
+        "qvel": noisy_qvel,
         "ctrl": ctrl,
         "dt": np.float64(dt),
         "clean_qpos": qpos,
         "clean_qvel": qvel,
     }
+
+
+def add_sensor_noise(rng: np.random.Generator, m: mujoco.MjModel, qpos: np.ndarray,
+                     qvel: np.ndarray, qpos_noise: float, qvel_noise: float):
+    """The sensor model of :func:`synthesize`: Gaussian noise of sd ``qpos_noise`` on every
+    ``qpos [..., nq]`` coordinate (quaternions renormalised after it) and ``qvel_noise`` on
+    every ``qvel [..., nv]`` one. Returns new arrays."""
+    out_q = qpos + rng.normal(0, qpos_noise, qpos.shape) * _qpos_noise_mask(m)
+    out_v = qvel + rng.normal(0, qvel_noise, qvel.shape)
     # keep quaternions unit after the noise
     for j in range(m.njnt):
         if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)):
             a = m.jnt_qposadr[j] + (3 if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE) else 0)
-            q = out["qpos"][..., a:a + 4]
-            out["qpos"][..., a:a + 4] = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return out
+            q = out_q[..., a:a + 4]
+            out_q[..., a:a + 4] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return out_q, out_v
 
 
 def _qpos_noise_mask(m):

@@ -16,7 +16,13 @@
    probed on a grid of values (:func:`._fit.grid_screen`) and the best few are fitted by
    golden-section search (:func:`._fit.fit_line`).
 5. Verdict: ``explained`` if the chosen effects close at least ``explained_fraction``
-   of the held-out gap; otherwise, if the H-step residual is predictable from the
+   of the held-out gap, or -- when the sensor noise is stated -- if the corrected model's
+   held-out gap is at the noise floor (what that noise alone leaves under the corrected
+   model, by a parametric bootstrap, :mod:`._floor`) and the corrected model beats the
+   nominal one on the same held-out segments (paired block t-test, p < ``floor_p_value``
+   over the number of candidates whose held-out error was compared;
+   the noise realisation that dominates each gap cancels in the pair) (on a robot with stiff contacts the replay from a noisy measured start state
+   diverges so fast that no model closes most of the raw gap); otherwise, if the H-step residual is predictable from the
    state and command on held-out data (random-feature ridge regression, R^2 above
    ``predictable_r2``), ``unexplained`` (effects that helped only in part are listed as
    ``partial_effects``, not claimed), and a GP is fitted to the residual; if not,
@@ -44,7 +50,11 @@ class DiscrepancyConfig:
     probe candidates on a grid and fit them by a derivative-free line search (None: only
     for models whose contact count varies over the data, where the loss has jumps);
     ``line_evals``: loss evaluations of that search. ``effects``: consider only these
-    effect names (None: the whole vocabulary)."""
+    effect names (None: the whole vocabulary). ``sensor_noise``: (qpos sd, qvel sd) of the
+    measurements, in qpos / qvel units; when given, the noise floor of the held-out gap is
+    estimated by a parametric bootstrap of ``floor_replicates`` replicates (:mod:`._floor`)
+    and enters the verdict (step 5) together with a paired test of the held-out improvement
+    at level ``floor_p_value``."""
 
     H: int = 10
     L: int = 5
@@ -64,6 +74,9 @@ class DiscrepancyConfig:
     grid_probe: bool | None = None
     line_evals: int = 12
     effects: tuple[str, ...] | None = None
+    sensor_noise: tuple[float, float] | None = None
+    floor_replicates: int = 8
+    floor_p_value: float = 0.01
 
 
 @dataclasses.dataclass
@@ -323,8 +336,31 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
             effects_out.append({"name": c.name, "target": c.target, "value": float(v), "unit": c.unit,
                                 "interval": [float(iv[0]), float(iv[1])], "sd": float(sd),
                                 "nominal": c.nominal})
+    floor = None
+    if cfg0.sensor_noise is not None:
+        say("estimating the noise floor of the held-out gap (parametric bootstrap)")
+        from jaxmdrl.discrepancy._floor import noise_floor
+
+        floor = noise_floor(sim, theta, meas, held, w, eps, cfg0.max_held_segments,
+                            cfg0.sensor_noise, cfg0.floor_replicates, cfg0.seed)
+    # at the floor: the corrected model leaves only what sensor noise would leave on its
+    # own data, and it is better than the nominal one on the same held-out segments
+    paired = None
+    floor_explains = False
+    if floor is not None and chosen:
+        from jaxmdrl.discrepancy._floor import paired_improvement
+
+        he_traj = np.concatenate([ch["_traj"][ch["mask"] > 0] for ch, _ in he_chunks])
+        he_t = np.concatenate([ch["_t"][ch["mask"] > 0] for ch, _ in he_chunks])
+        paired = paired_improvement(e0, e_after, he_traj, he_t, H)
+        # the effects were chosen by their held-out error among every fitted candidate:
+        # Bonferroni over those
+        n_tested = max(sum(len(r["fits"]) for r in rounds), 1)
+        paired["candidates_compared"] = n_tested
+        floor_explains = bool(floor.at_floor(float(np.mean(e_after)))
+                              and paired["p_value"] < cfg0.floor_p_value / n_tested)
     partial = []
-    if chosen and closed >= cfg0.explained_fraction:
+    if chosen and (closed >= cfg0.explained_fraction or floor_explains):
         verdict = "explained"
     elif chosen or r2_before > cfg0.predictable_r2:
         verdict = "unexplained"
@@ -356,6 +392,20 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
         # held-out gap with the partial effects applied (they are not claimed)
         "gap_partial": gap_after if partial else None,
         "gap_closed_fraction": closed if verdict == "explained" else 0.0,
+        "noise_floor": None if floor is None else {
+            "sensor_noise": {"qpos_sd": floor.sensor_noise[0], "qvel_sd": floor.sensor_noise[1]},
+            "replicates": len(floor.mse),
+            "gap_floor": floor.gap,
+            "gap_floor_upper": float(np.sqrt(floor.upper)),
+            "after_at_floor": floor.at_floor(float(np.mean(e_after))),
+            "before_at_floor": floor.at_floor(float(np.mean(e0))),
+            "gap_above_floor": {"before": floor.above(float(np.mean(e0))),
+                                "after": floor.above(float(np.mean(e_after)))},
+            "paired_improvement": paired,
+            "definition": ("held-out gap of the corrected model on its own simulated data with the "
+                           "stated sensor noise (parametric bootstrap, MJX); *_at_floor: the "
+                           "measured mean squared gap is inside the 95 % prediction interval of "
+                           "the replicates; gap_above_floor: sqrt(max(gap^2 - gap_floor^2, 0))")},
         "gap_definition": ("RMS over held-out segments, steps 1..H and all position (tangent) and "
                            "velocity channels, of (simulated - measured) / channel scale; "
                            "per_dof before/after: RMS H-step position error in the joint's unit "
