@@ -34,6 +34,8 @@ def add_arguments(p):
                         "(x-y descriptor; 16384 evaluations give about 235 gaits). The "
                         "planner keeps 0.15 m of clearance from the virtual obstacles")
     p.add_argument("--chunk", type=int, default=5, help="actions per compiled call")
+    p.add_argument("--group", type=int, default=32,
+                   help="replicates per compiled call (unfinished ones only)")
     p.add_argument("--devices", default="auto",
                    help="split the replicates over devices: auto (every GPU, or one CPU "
                         "device per core) or 1")
@@ -75,6 +77,7 @@ def run(args) -> int:
     check(args.simulations >= 1, "--simulations must be >= 1")
     check(args.max_actions >= 1, "--max-actions must be >= 1")
     check(args.chunk >= 1, "--chunk must be >= 1")
+    check(args.group >= 1, "--group must be >= 1")
     check(args.devices in ("auto", "1"), f"--devices must be auto or 1, not {args.devices!r}")
     from jaxmdrl import parallel
 
@@ -102,23 +105,21 @@ def run(args) -> int:
         "auto" if args.devices == "auto" else "one")
 
     n_dev = parallel.num_shards(parallel.batch_mesh("auto" if args.devices == "auto" else "one"))
-
-    def bucket(n):
-        """Batch size for n unfinished replicates: a power of two >= n (and >= devices)."""
-        return min(3 * R, max(n_dev, 1 << max(int(n) - 1, 0).bit_length()))
+    group = min(-(-args.group // n_dev) * n_dev, -(-3 * R // n_dev) * n_dev)
 
     def chunk(i, st, active):
-        """One compiled call of ``--chunk`` actions for the replicates ``active`` only (the
-        finished ones would be carried unchanged at full cost): they are gathered into a
-        power-of-two batch (a few compiles in all), padded by repeating the last one, run
-        with their own keys and written back."""
+        """``--chunk`` actions for the unfinished replicates ``active``, in groups of
+        ``--group`` (one compiled shape; the last group is padded by repeating a replicate).
+        Small groups keep the vmapped while-loops (MJX's solver, the planner) from waiting on
+        the slowest of all replicates, and finished replicates cost nothing."""
         keys = jax.random.split(jax.random.fold_in(key_run, i),
                                 3 * R * args.chunk).reshape(3 * R, args.chunk)
-        if len(active) == 3 * R:
-            return run_chunks(keys, st)
-        idx = np.concatenate([active, np.full(bucket(len(active)) - len(active), active[-1])])
-        sub = run_chunks(keys[idx], jax.tree.map(lambda x: x[idx], st))
-        return jax.tree.map(lambda x, y: x.at[idx].set(y), st, sub)
+        pad = (-len(active)) % group
+        idx = np.concatenate([active, np.full(pad, active[-1])]).reshape(-1, group)
+        outs = [run_chunks(keys[g], jax.tree.map(lambda x: x[g], st)) for g in idx]
+        sub = jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+        flat = idx.reshape(-1)
+        return jax.tree.map(lambda x, y: x.at[flat].set(y), st, sub)
 
     total = config.max_steps
     bar = tqdm(total=3 * R * config.num_goals, desc="goals done", unit="goal")
@@ -132,11 +133,9 @@ def run(args) -> int:
             0, config.num_goals).sum())
         bar.update(now - done_goals)
         done_goals = now
-        unfinished = np.flatnonzero(~np.asarray(state.done))
-        if len(unfinished) == 0 or i * args.chunk >= total:
+        active = np.flatnonzero(~np.asarray(state.done))
+        if len(active) == 0 or i * args.chunk >= total:
             break
-        if bucket(len(unfinished)) <= len(active) // 2 or len(active) < 3 * R:
-            active = unfinished       # shrink the batch once it would halve
     bar.close()
     wall = time.perf_counter() - t_start
 
