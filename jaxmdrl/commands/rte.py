@@ -98,7 +98,8 @@ def run(args) -> int:
     methods = jnp.repeat(jnp.arange(3, dtype=jnp.int32), R)           # [3R]: rte, none, greedy
     key_goals, key_run = jax.random.split(jax.random.key(args.seed))
     goal_keys = jnp.concatenate([jax.random.split(key_goals, R)] * 3)  # same goals per method
-    state = jax.jit(jax.vmap(lambda k, m: rte.init(k, world, rep, config, m)))(goal_keys, methods)
+    state = jax.device_get(
+        jax.jit(jax.vmap(lambda k, m: rte.init(k, world, rep, config, m)))(goal_keys, methods))
 
     run_chunks = parallel.batch_map(
         jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config)),
@@ -116,10 +117,19 @@ def run(args) -> int:
                                 3 * R * args.chunk).reshape(3 * R, args.chunk)
         pad = (-len(active)) % group
         idx = np.concatenate([active, np.full(pad, active[-1])]).reshape(-1, group)
-        outs = [run_chunks(keys[g], jax.tree.map(lambda x: x[g], st)) for g in idx]
-        sub = jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+        # the state lives on the host between calls: gathering from / scattering into arrays
+        # sharded over CPU devices would run cross-device collectives, which abort when a
+        # loaded machine starves one device thread for 40 s
+        outs = [jax.device_get(run_chunks(keys[g], jax.tree.map(lambda x: x[g], st)))
+                for g in idx]
         flat = idx.reshape(-1)
-        return jax.tree.map(lambda x, y: x.at[flat].set(y), st, sub)
+
+        def put(x, *ys):
+            x = np.array(x)
+            x[flat] = np.concatenate(ys)
+            return x
+
+        return jax.tree.map(put, st, *outs)
 
     total = config.max_steps
     bar = tqdm(total=3 * R * config.num_goals, desc="goals done", unit="goal")
