@@ -226,3 +226,25 @@ def test_planner_avoids_collisions_and_reaches_an_adjacent_goal(repertoire):
     end = rte.compose(pose, out)
     assert float(jnp.linalg.norm(end[:2] - goal)) < world.goal_radius
 
+
+
+def test_command_groups_replicates_without_changing_results(tmp_path):
+    """`jaxmdrl rte` runs only the unfinished replicates, in fixed groups padded by
+    repetition: any group size gives the same per-goal outcomes as one batch of all."""
+    import json
+
+    from jaxmdrl.cli import main
+
+    out = {}
+    for group in (2, 9):          # 3 methods x 3 replicates = 9: one group vs five padded
+        path = tmp_path / f"g{group}.json"
+        assert main(["rte", "--backend", "kinematic", "--replicates", "3", "--goals", "2",
+                     "--simulations", "30", "--map-iterations", "6", "--group", str(group),
+                     "--devices", "1", "--json", str(path)]) == 0
+        summary = json.loads(path.read_text())["summary"]
+        summary.pop("wall_s")
+        out[group] = summary
+    assert out[2] == out[9]
+    assert 0.0 < out[9]["success_rate"] <= 1.0 and out[9]["actions_median"] >= 1.0
+    # bad input is one clear line and exit status 2
+    assert main(["rte", "--backend", "kinematic", "--group", "0"]) == 2

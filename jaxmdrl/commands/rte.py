@@ -102,25 +102,28 @@ def run(args) -> int:
         jax.jit(jax.vmap(lambda k, m: rte.init(k, world, rep, config, m)))(goal_keys, methods))
 
     run_chunks = parallel.batch_map(
-        jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config)),
+        jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config, args.chunk)),
         "auto" if args.devices == "auto" else "one")
 
     n_dev = parallel.num_shards(parallel.batch_mesh("auto" if args.devices == "auto" else "one"))
     group = min(-(-args.group // n_dev) * n_dev, -(-3 * R // n_dev) * n_dev)
 
-    def chunk(i, st, active):
+    # every replicate's own key (action t uses fold_in(key, t), as in rte.run), kept as raw
+    # data so that each group takes its rows without re-consuming one key array
+    keys = np.asarray(jax.random.key_data(jax.random.split(key_run, 3 * R)))
+
+    def chunk(st, active):
         """``--chunk`` actions for the unfinished replicates ``active``, in groups of
         ``--group`` (one compiled shape; the last group is padded by repeating a replicate).
         Small groups keep the vmapped while-loops (MJX's solver, the planner) from waiting on
         the slowest of all replicates, and finished replicates cost nothing."""
-        keys = jax.random.split(jax.random.fold_in(key_run, i),
-                                3 * R * args.chunk).reshape(3 * R, args.chunk)
         pad = (-len(active)) % group
         idx = np.concatenate([active, np.full(pad, active[-1])]).reshape(-1, group)
         # the state lives on the host between calls: gathering from / scattering into arrays
         # sharded over CPU devices would run cross-device collectives, which abort when a
         # loaded machine starves one device thread for 40 s
-        outs = [jax.device_get(run_chunks(keys[g], jax.tree.map(lambda x: x[g], st)))
+        outs = [jax.device_get(run_chunks(jax.random.wrap_key_data(keys[g]),
+                                          jax.tree.map(lambda x: x[g], st)))
                 for g in idx]
         flat = idx.reshape(-1)
 
@@ -136,7 +139,7 @@ def run(args) -> int:
     i, done_goals = 0, 0
     active = np.arange(3 * R)
     while True:
-        state = chunk(i, state, active)
+        state = chunk(state, active)
         i += 1
         gi = np.asarray(state.goal_index)
         now = int(np.where(np.asarray(state.crashed), config.num_goals, gi).clip(

@@ -550,13 +550,16 @@ def rte_step(key: jax.Array, state: RTEState, world: World, repertoire: Repertoi
     return jax.tree.map(lambda n, o: jnp.where(state.done, o, n), new, state)
 
 
-def run_chunk(keys: jax.Array, state: RTEState, world: World, repertoire: Repertoire,
-              execute: Executor, config: RTEConfig) -> RTEState:
-    """``len(keys)`` actions of one replicate as a ``lax.scan`` (vmap it over replicates)."""
-    def body(s, k):
-        return rte_step(k, s, world, repertoire, execute, config), None
+def run_chunk(key: jax.Array, state: RTEState, world: World, repertoire: Repertoire,
+              execute: Executor, config: RTEConfig, num_actions: int) -> RTEState:
+    """``num_actions`` actions of one replicate as a ``lax.scan`` (vmap it over replicates);
+    action t uses ``fold_in(key, t)`` exactly as :func:`run` does, so chunks of a run with
+    the same ``key`` give the whole run."""
+    def body(s, _):
+        return rte_step(jax.random.fold_in(key, s.t), s, world, repertoire, execute,
+                        config), None
 
-    return jax.lax.scan(body, state, keys)[0]
+    return jax.lax.scan(body, state, None, length=num_actions)[0]
 
 
 def run(key: jax.Array, world: World, repertoire: Repertoire, execute: Executor,
