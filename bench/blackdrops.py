@@ -8,15 +8,15 @@ to get reasonable computation times"; it publishes no per-episode seconds, so th
 carries no peer value.
 
     python bench/blackdrops.py --quick --json out.json     # 2 replicates, 1 episode
-    python bench/blackdrops.py --json out.json             # 10 replicates (GPU: 32), 5 episodes
+    python bench/blackdrops.py --json out.json             # 10 replicates (GPU: 32), 4 episodes
     python bench/blackdrops.py --ppo-only 9.6 --json p.json  # only PPO, to a given reward
 
-Full mode uses CMA-ES lambda0 = 64 with 4 model rollouts per evaluation and 16000
-evaluations (UH by sigma). Measured from the same model (10 replicates after 3 episodes):
-the libcmaes default (lambda0 = 16, one rollout, 4000 evaluations) returns policies whose
-expected model return (32 fresh rollouts) has a median of 5.9 and 6.3 on the system;
-lambda0 64 with one rollout 4.0 / 3.9 (it selects lucky single rollouts); lambda0 64 with
-4 rollouts 9.3 / 9.6, for about 3.5x the CPU time.
+Full mode uses the command's defaults, the settings measured to solve (see
+``jaxmdrl.methods.blackdrops.BlackDropsConfig``): CMA-ES lambda0 = 64, 4 model rollouts per
+evaluation, 6000 evaluations, UH by sigma, the first optimisation from small weights
+(+/- 0.5), the policy seeing the learned observation noise in model rollouts; 4 learned
+episodes (20 s of interaction). ``--max-evals`` raises the budget towards the
+reference's run-to-convergence CMA-ES (e.g. on a GPU).
 """
 
 from __future__ import annotations
@@ -120,21 +120,21 @@ def main():
     args = p.parse_args()
     gpu = jax.devices()[0].platform == "gpu"
     R = args.replicates or (2 if args.quick else (32 if gpu else 10))
-    E = args.episodes or (1 if args.quick else 5)
-    # full mode: the settings measured to work (see README): lambda0 64, 4 model rollouts
-    # per evaluation, 16000 evaluations, UH by sigma; quick mode: a small CI-size run
-    evals = args.max_evals or (600 if args.quick else 16000)
-    popsize = args.popsize or (16 if args.quick else 64)
-    rollouts = args.rollouts or (1 if args.quick else 4)
+    E = args.episodes or (1 if args.quick else 4)
+    # full mode: the command's defaults (the solving settings); quick mode: a small CI-size
+    # run (lambda0 16, one rollout, 600 evaluations)
+    evals = args.max_evals or (600 if args.quick else None)
+    popsize = args.popsize or (16 if args.quick else None)
+    rollouts = args.rollouts or (1 if args.quick else None)
     ppo_steps = args.ppo_steps or (10_000 if args.quick else (2_000_000 if gpu else 300_000))
     rec = Recorder("blackdrops", quick=args.quick, peers=("brax",))
 
     if args.ppo_only is None:
         cfg, s, driver, total, cpu, records = run_blackdrops(
-            R, E, evals, popsize=popsize, rollouts=rollouts, uh_treatment="sigma")
+            R, E, evals, popsize=popsize, rollouts=rollouts)
         case = f"cartpole-R{R}-E{E}"
-        common = dict(compile_s=driver.compile_s, replicates=R, max_evals=evals,
-                      popsize=popsize, rollouts=rollouts)
+        common = dict(compile_s=driver.compile_s, replicates=R, max_evals=cfg.max_evals,
+                      popsize=cfg.popsize, rollouts=cfg.rollouts)
         fit_med = float(np.median(s["model_fit_s_per_episode"]))
         opt_med = float(np.median(s["policy_opt_s_per_episode"]))
         rec.row(case, "model_fit_s_per_episode", "lower", fit_med, per_replicate=fit_med / R,

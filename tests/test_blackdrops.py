@@ -61,6 +61,45 @@ def test_mean_model_rollout_matches_numpy_loop():
     np.testing.assert_allclose(float(got), total, rtol=1e-3, atol=1e-4)
 
 
+def test_policy_observation_noise_in_rollouts_matches_the_system():
+    # On the system the policy sees s + N(0, 0.01^2). The GP learns the noise of a state
+    # change (two observations), so the rollouts give the policy sigma_n / sqrt(2): fitted
+    # on two random episodes, that is the system's 0.01 for the positions (x, theta),
+    # whose changes the GP fits to the noise level.
+    task = CartPole(backend="analytic")
+    cfg = bd.BlackDropsConfig(task=task, episodes=1).validate()
+    state, _ = jax.jit(lambda k: bd.init(k, cfg))(jax.random.key(11))
+    state, _ = jax.jit(lambda k, s: bd.run_on_system(k, cfg, s, random=True))(
+        jax.random.key(12), state)
+    _, post, _ = jax.jit(lambda k, s: bd.fit_model(k, cfg, s))(jax.random.key(13), state)
+    sd = np.asarray(bd.observation_noise_sd(cfg, post))
+    np.testing.assert_allclose(sd[:2], task.obs_noise, rtol=0.5)
+    for off in (cfg.replace(policy_obs_noise=False), cfg.replace(stochastic=False)):
+        assert np.all(np.asarray(bd.observation_noise_sd(off, post)) == 0.0)
+
+
+def test_first_policy_is_unsaturated_unlike_the_reference_box_draw():
+    # init() starts the first optimisation from weights in +/- 0.5: along the random
+    # episode's observations the hidden tanh units stay in their linear range (the
+    # policy is smooth in the state); weights drawn in the whole box [-5, 5] (the
+    # reference's start) saturate most units (a bang-bang, discontinuous policy)
+    task = CartPole(backend="analytic")
+    cfg = bd.BlackDropsConfig(task=task, episodes=1).validate()
+    states, _ = jax.vmap(lambda k: bd.init(k, cfg))(jax.random.split(jax.random.key(21), 8))
+    feats = task.model_input(task.run_episode(jax.random.key(22), task.random_action).obs)
+
+    def saturated_fraction(params):  # |tanh(a)| > 0.95 over units x states x replicates
+        pol = cfg.policy
+        h = jax.vmap(lambda p: jnp.tanh(pol._scaled(feats) @ pol.unflatten(p)["W1"].T
+                                        + pol.unflatten(p)["b1"]))(params)
+        return float(jnp.mean(jnp.abs(h) > 0.95))
+
+    box = jax.vmap(lambda k: cfg.policy.random_params(k, cfg.bound))(
+        jax.random.split(jax.random.key(23), 8))
+    assert saturated_fraction(states.policy_params) < 0.05
+    assert saturated_fraction(box) > 0.4
+
+
 def test_model_identification_and_gpmi_recover_pendubot_parameters():
     task = Pendubot(backend="analytic", horizon_s=1.0)  # 20 steps per episode
     data = _random_data(task, jax.random.key(4), 3, 60)

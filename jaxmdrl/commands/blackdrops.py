@@ -16,8 +16,9 @@ HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
-    parser.add_argument("--episodes", type=int, default=5,
-                        help="learned episodes after the random one (default 5)")
+    parser.add_argument("--episodes", type=int, default=4,
+                        help="learned episodes after the random one (default 4: 20 s of "
+                             "interaction with the random 4-s episode, the acceptance budget)")
     parser.add_argument("--replicates", type=int, default=1)
     parser.add_argument("--prior", default="none", choices=("none", "fixed", "gpmi", "mi"),
                         help="GP mean: none (zero), fixed (simulator with the wrong phi0), "
@@ -30,11 +31,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wrong-prior factors applied to the true parameters "
                              "(default: gpmi.WRONG_FACTORS)")
     parser.add_argument("--policy", default="nn", choices=("nn", "rbf", "linear"))
-    parser.add_argument("--rollouts", type=int, default=1, help="model rollouts per evaluation")
+    parser.add_argument("--rollouts", type=int, default=None,
+                        help="model rollouts averaged per CMA-ES evaluation (default: the "
+                             "config's, 4)")
     parser.add_argument("--max-evals", type=int, default=None,
                         help="CMA-ES evaluations per optimisation (default: the config's)")
     parser.add_argument("--popsize", type=int, default=None,
                         help="CMA-ES initial population lambda0 (default: the config's)")
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="UH-CMA-ES uncertainty handling (the reference's -u; off by "
+                             "default: within the default budget it keeps CMA-ES from "
+                             "converging)")
     parser.add_argument("--uh-treatment", default=None, choices=("evals", "sigma", "both"),
                         help="what CMA-ES uncertainty handling raises under noise")
     parser.add_argument("--backend", default="mjx", choices=("mjx", "analytic"),
@@ -62,11 +69,15 @@ def build_config(args):
     if args.policy != "nn":
         policy = make_policy(args.policy, task.model_input_dim, task.action_dim,
                              max_u=task.MAX_U, input_limits=task.policy_input_limits())
-    kwargs = dict(task=task, policy=policy, episodes=args.episodes, rollouts=args.rollouts,
-                  prior=args.prior, phi0=phi0)
+    kwargs = dict(task=task, policy=policy, episodes=args.episodes, prior=args.prior, phi0=phi0)
+    if args.rollouts is not None:
+        check(args.rollouts >= 1, "--rollouts must be >= 1")
+        kwargs["rollouts"] = args.rollouts
     if args.popsize is not None:
         check(args.popsize >= 4, "--popsize must be >= 4")
         kwargs["popsize"] = args.popsize
+    if args.uncertainty:
+        kwargs["uncertainty"] = True
     if args.uh_treatment is not None:
         kwargs["uh_treatment"] = args.uh_treatment
     if args.max_evals is not None:
@@ -109,8 +120,9 @@ def run(args) -> int:
            "config": {"system": args.system, "episodes": args.episodes,
                       "replicates": args.replicates, "prior": args.prior,
                       "phi0": list(config.phi0), "policy": args.policy,
-                      "policy_params": config.policy.num_params, "rollouts": args.rollouts,
+                      "policy_params": config.policy.num_params, "rollouts": config.rollouts,
                       "max_evals": config.max_evals, "popsize": config.cmaes_config.lam0,
+                      "uncertainty": config.uncertainty,
                       "uh_treatment": config.uh_treatment, "backend": args.backend,
                       "capacity": config.capacity},
            **out}

@@ -19,9 +19,15 @@ optimise the policy on the model with CMA-ES, (3) run it on the system and add t
 - Policy evaluation (paper sec. III-B, eq. 9-10): a rollout on the model draws every
   step from the GP's predictive distribution, each output clipped to mu +/- sigma
   (``system.hpp::predict_policy``); the return of one rollout is a noisy measurement of
-  the expected return. The CMA-ES population x rollouts is one vmapped computation.
+  the expected return; a candidate's value is the mean of R of them (the current
+  reference's ``opt_evals``). The policy sees the state plus the learned observation
+  noise, as on the system (PILCO's ``propagated.m``). The CMA-ES population x rollouts
+  is one vmapped computation.
 - Optimiser: :func:`jaxmdrl.cmaes.minimize` with IPOP restarts, elitism, bounds
-  [-5, 5] and UH-CMA-ES uncertainty handling (``-m -1 -r 1 -b 5 -e 1 -u -s``).
+  [-5, 5] (the reference's ``-m -1 -r 1 -b 5 -e 1 -u -s``; UH-CMA-ES uncertainty
+  handling is an option, off by default: see :class:`BlackDropsConfig`), started from
+  small weights, the answer picked between the run's mean and best-seen candidate by
+  fresh rollouts (:func:`optimise_policy`).
 
 Everything is a pure function of a key and a traced :class:`BlackDropsState`; the
 static :class:`BlackDropsConfig` fixes all sizes. :func:`run` is the whole experiment
@@ -67,30 +73,49 @@ class BlackDropsConfig:
     ``task``: the system; ``policy``: a policy of :mod:`jaxmdrl.policies` (default: the
     reference's NN, 10 tanh units, inputs divided by the task's limits); ``episodes``:
     learned episodes after the random one; ``capacity``: GP data rows (default all the
-    episodes); ``rollouts``: model rollouts R per candidate evaluation; ``stochastic``:
-    sample the GP (False: mean model, the paper's "No var" ablation); ``bound``: box of
-    the policy parameters; ``sigma0``: initial CMA-ES step size; ``popsize``: CMA-ES
-    lambda0 (0 = 4 + 3 ln D); ``max_restarts``: IPOP restarts; ``max_evals``: evaluation
-    budget of one optimisation; ``tolfun``: CMA-ES f-range stop (on returns);
-    ``prior``: one of ``PRIORS``; ``phi0``: the (wrong) simulator parameters the prior
-    starts from; ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the
-    one-step-error fit (``prior="mi"``).
+    episodes); ``rollouts``: model rollouts R per candidate evaluation (the mean is the
+    candidate's value; the current reference's ``opt_evals`` is 5); ``stochastic``: sample
+    the GP (False: mean model, the paper's "No var" ablation); ``policy_obs_noise``: the
+    policy sees noisy states in model rollouts (:func:`observation_noise_sd`); ``bound``:
+    box of the policy parameters; ``init_bound``: the first optimisation starts from
+    parameters uniform in ``[-init_bound, init_bound]`` (see :func:`init`); ``sigma0``:
+    initial CMA-ES step size; ``popsize``: CMA-ES lambda0 (0 = 4 + 3 ln D, libcmaes'
+    16 for the cart-pole network); ``max_restarts``: IPOP restarts; ``uh_treatment``: what
+    uncertainty handling raises (``"sigma"``: libcmaes' step-size increase);
+    ``max_evals``: evaluation budget of one optimisation (candidate evaluations, each of
+    R rollouts); ``select_rollouts``: fresh rollouts that pick the answer of a run
+    (:func:`optimise_policy`); ``tolfun``: CMA-ES f-range stop (on returns); ``prior``: one of
+    ``PRIORS``; ``phi0``: the (wrong) simulator parameters the prior starts from;
+    ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the one-step-error
+    fit (``prior="mi"``).
+
+    The defaults (lambda0 64, R = 4, 6000 evaluations, no uncertainty handling, start in
+    +/- 0.5, answer picked by 32 fresh rollouts) are the measured solving settings for the
+    cart-pole on a 2-core CPU budget. The reference (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets
+    a lambda-16 UH-CMA-ES on single rollouts run to convergence (up to 900 (D + 3)^2
+    evaluations, ~10^5-10^6, hence its 8-12 cores); within 6000 evaluations UH's step-size
+    increase keeps the run from converging (exact model, 3 seeds: best-seen policies at
+    12.0 / 11.8 / 26.8 on the system with UH, 8.8 / 30.2 / 26.9 without), and averaging
+    R = 4 rollouts already tames the noise that UH is for.
     """
 
     task: EpisodicTask = static_field()
     policy: object = static_field(default=None)
     episodes: int = static_field(default=5)
     capacity: int = static_field(default=0)
-    rollouts: int = static_field(default=1)
+    rollouts: int = static_field(default=4)
     stochastic: bool = static_field(default=True)
+    policy_obs_noise: bool = static_field(default=True)
     bound: float = static_field(default=5.0)
+    init_bound: float = static_field(default=0.5)
     sigma0: float = static_field(default=1.0)
-    popsize: int = static_field(default=0)
+    popsize: int = static_field(default=64)
     max_restarts: int = static_field(default=1)
     elitism: bool = static_field(default=True)
-    uncertainty: bool = static_field(default=True)
-    uh_treatment: str = static_field(default="evals")
-    max_evals: int = static_field(default=4000)
+    uncertainty: bool = static_field(default=False)
+    uh_treatment: str = static_field(default="sigma")
+    max_evals: int = static_field(default=6000)
+    select_rollouts: int = static_field(default=32)
     tolfun: float = static_field(default=1e-6)
     prior: str = static_field(default="none")
     phi0: tuple | None = static_field(default=None)
@@ -270,25 +295,44 @@ def sample_delta(key, mean, var):
     return mean + jnp.sqrt(var) * eps
 
 
+def observation_noise_sd(config: BlackDropsConfig, model) -> jax.Array:
+    """Standard deviation ``[S]`` of the observation noise the policy sees in model
+    rollouts. On the system the policy acts on ``s + N(0, sigma_obs^2)``; the GP's learned
+    noise variance of a state *change* is that of two observations, so (PILCO's
+    ``propagated.m``, which adds half the learned noise variance to the state before the
+    policy) ``sigma_obs^2 = sigma_n^2 / 2``. Zero for ``prior="mi"`` (no noise model), for
+    the deterministic mean model (``stochastic`` off) and when ``config.policy_obs_noise``
+    is off (the reference Black-DROPS code's rollouts)."""
+    S = config.task.state_dim
+    if not (config.policy_obs_noise and config.stochastic) or config.prior == "mi":
+        return jnp.zeros((S,))
+    return jnp.sqrt(0.5 * jnp.exp(model.params.log_noise))
+
+
 def model_returns(key, config: BlackDropsConfig, model, params):
     """Returns of ``params [P, D]`` on the model, ``[P, R]`` (R = ``config.rollouts``).
 
     Every rollout starts from the task's initial distribution; every step draws
     ``s_{t+1} = s_t + mu + sigma * clip(eps, -1, 1)``, ``eps ~ N(0, I)`` (per output), or the
     mean when ``config.stochastic`` is off; the return is the sum of the task's reward of
-    the T states reached. The P x R rollouts advance together: one GP query of P R
-    points per step.
+    the T states reached. The policy sees ``s_t + N(0, sigma_obs^2)``
+    (:func:`observation_noise_sd`), as it sees noisy observations on the system. The
+    P x R rollouts advance together: one GP query of P R points per step.
     """
     task, policy = config.task, config.policy
     P, R, S, T = params.shape[0], config.rollouts, task.state_dim, task.horizon
     key_init, key_steps = jax.random.split(key)
     s0 = jax.vmap(task.reset)(jax.random.split(key_init, P * R)).reshape(P, R, S)
+    obs_sd = observation_noise_sd(config, model).astype(s0.dtype)
 
     def body(carry, _):
         s, k = carry
-        k, key_step = jax.random.split(k)
+        k, key_step, key_obs = jax.random.split(k, 3)
         feats = task.model_input(s)  # [P, R, F]
-        u = jax.vmap(policy.apply)(params, feats)  # [P, R, A]
+        # without this, a policy tuned on the model's clean states can rely on a chaotic,
+        # non-stabilising trajectory that the system's 0.01 observation noise breaks
+        obs = s + obs_sd * jax.random.normal(key_obs, s.shape, s.dtype)
+        u = jax.vmap(policy.apply)(params, task.model_input(obs))  # [P, R, A]
         Zq = jnp.concatenate([feats, u], axis=-1).reshape(P * R, -1)
         mean, var = model_predict(config, model, Zq)
         delta = sample_delta(key_step, mean, var) if config.stochastic else mean
@@ -302,21 +346,38 @@ def model_returns(key, config: BlackDropsConfig, model, params):
 
 def optimise_policy(key, config: BlackDropsConfig, state: BlackDropsState, model):
     """Policy optimisation on the model: maximise the mean return of R stochastic
-    rollouts with IPOP-CMA-ES (bounds, elitism, uncertainty handling), from the current
-    parameters. Returns ``(state, result)`` with a :class:`jaxmdrl.cmaes.CMAESResult`."""
+    rollouts with IPOP-CMA-ES (bounds, elitism, optional uncertainty handling), from the
+    current parameters. Returns ``(state, result)`` with a :class:`jaxmdrl.cmaes.CMAESResult`.
+
+    The answer is chosen between the two recommendations of a noisy CMA-ES run, the
+    distribution mean (limbo's answer with uncertainty handling) and the best-seen
+    candidate (its answer otherwise), by the mean return of ``config.select_rollouts``
+    fresh model rollouts each (0: the reference's fixed rule). Neither rule is safe
+    within a bounded budget: the mean of an unconverged run is an average of diverse
+    policies (exact cart-pole model, 6000 evaluations of 4 rollouts, UH by sigma: mean
+    6.5 / 4.9 / 9.7 against best-seen 12.0 / 11.8 / 26.8 on the system, 3 seeds), and the
+    best-seen value is biased upwards by the noise that selected it.
+    """
     b = config.bound
+    key_opt, key_sel = jax.random.split(key)
 
     def objective(k, X):
         return jnp.mean(model_returns(k, config, model, X), axis=-1)
 
-    res = cmaes.minimize(objective, state.policy_params, config.sigma0, key,
+    res = cmaes.minimize(objective, state.policy_params, config.sigma0, key_opt,
                          config=config.cmaes_config, maximize=True, noisy=True,
                          lower=-b, upper=b, max_evals=config.max_evals,
                          ftarget=float("inf"))  # no target (the default -inf is for minimising)
-    # with uncertainty handling the distribution mean is the robust answer (limbo returns
-    # it when handle_uncertainty is on); keep the best-seen one when it is not finite
-    best = cmaes.to_bounds(res.state.mean, -b, b) if config.uncertainty else res.best_x
-    best = jnp.where(jnp.all(jnp.isfinite(best)), best, res.best_x)
+    mean_x = cmaes.to_bounds(res.state.mean, -b, b)
+    mean_x = jnp.where(jnp.all(jnp.isfinite(mean_x)), mean_x, res.best_x)
+    if config.select_rollouts > 0:
+        cands = jnp.stack([mean_x, res.best_x])  # [2, D]
+        sel = config.replace(rollouts=config.select_rollouts)
+        vals = jnp.mean(model_returns(key_sel, sel, model, cands), axis=-1)
+        vals = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
+        best = cands[jnp.argmax(vals)]
+    else:
+        best = mean_x if config.uncertainty else res.best_x
     return state.replace(policy_params=best), res
 
 
@@ -339,7 +400,17 @@ def run_on_system(key, config: BlackDropsConfig, state: BlackDropsState, random:
 
 
 def init(key, config: BlackDropsConfig):
-    """Initial state and the random first episode. Returns ``(state, EpisodeRecord)``."""
+    """Initial state and the random first episode. Returns ``(state, EpisodeRecord)``.
+
+    The first policy optimisation starts from small parameters (uniform in
+    ``+/- config.init_bound``, 0.5): an unsaturated, nearly linear network. The reference
+    draws them in the whole box ``[-5, 5]``, where the 10 tanh units of the cart-pole
+    network are saturated (pre-activations of ~10): a bang-bang policy, discontinuous in
+    the state. Measured on the exact cart-pole model (CMA-ES lambda 64, 4 rollouts per
+    evaluation, 25 000 evaluations, 3 seeds), from the box 1 of 3 runs found a policy
+    that swings up and balances robustly on the system (mean return 31.7, others 15.2
+    and 8.5), from +/- 0.5 all 3 did (29.9, 32.0, 28.6; solved in 80-100 % of system
+    episodes)."""
     key_params, key_ep = jax.random.split(key)
     task = config.task
     dtype = jnp.result_type(float)
@@ -347,7 +418,7 @@ def init(key, config: BlackDropsConfig):
         data=gp.data_init(config.capacity, config.num_inputs, task.state_dim, dtype),
         gp_params=_initial_gp_params(config),
         log_phi=jnp.log(jnp.asarray(config.phi0, dtype)),
-        policy_params=config.policy.random_params(key_params, config.bound),
+        policy_params=config.policy.random_params(key_params, config.init_bound),
         episode=jnp.zeros((), jnp.int32))
     state, ep = run_on_system(key_ep, config, state, random=True)
     nan = jnp.asarray(jnp.nan, dtype)
