@@ -37,8 +37,8 @@ def add_arguments(p):
     p.add_argument("--group", type=int, default=32,
                    help="replicates per compiled call (unfinished ones only)")
     p.add_argument("--devices", default="auto",
-                   help="split the replicates over devices: auto (every GPU, or one CPU "
-                        "device per core) or 1")
+                   help="split the replicates over devices: auto (every GPU, or for the "
+                        "diffdrive one CPU device per core) or 1")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results (CONTRACTS.md) here")
     p.add_argument("--plot", default=None, help="write a PNG of the trajectories here")
@@ -81,8 +81,11 @@ def run(args) -> int:
     check(args.devices in ("auto", "1"), f"--devices must be auto or 1, not {args.devices!r}")
     from jaxmdrl import parallel
 
-    if args.devices == "auto":
-        parallel.request_cpu_devices()      # before JAX starts: replicates use every core
+    if args.devices == "auto" and args.robot == "diffdrive":
+        # before JAX starts: replicates use every core. Not for the hexapod, whose CPU robot
+        # is native MuJoCo behind a host callback (already multi-threaded; callbacks from
+        # several CPU devices at once deadlock)
+        parallel.request_cpu_devices()
     import jax
     import jax.numpy as jnp
     from tqdm import tqdm
