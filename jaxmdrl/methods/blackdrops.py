@@ -329,8 +329,9 @@ def model_returns(key, config: BlackDropsConfig, model, params):
         s, k = carry
         k, key_step, key_obs = jax.random.split(k, 3)
         feats = task.model_input(s)  # [P, R, F]
-        # without this, a policy tuned on the model's clean states can rely on a chaotic,
-        # non-stabilising trajectory that the system's 0.01 observation noise breaks
+        # the policy acts on a noisy observation, as on the system (the GP itself is queried
+        # at the model state): a policy tuned on clean states is never tested against the
+        # perturbation the system's observation noise gives it
         obs = s + obs_sd * jax.random.normal(key_obs, s.shape, s.dtype)
         u = jax.vmap(policy.apply)(params, task.model_input(obs))  # [P, R, A]
         Zq = jnp.concatenate([feats, u], axis=-1).reshape(P * R, -1)
