@@ -304,7 +304,7 @@ def main():
                              f"[floor: {'PASS' if extra['pass_floor'] else 'FAIL'}]")
             if gap_or is not None:
                 ok_red, frac, named = judge_reducible(res.report, effects, gap_or)
-                extra = dict(gap_oracle=gap_or, reducible_closed=frac, pass_reducible=float(ok_red))
+                extra.update(gap_oracle=gap_or, reducible_closed=frac, pass_reducible=float(ok_red))
                 note += (f", oracle shrink {1 - gap_or / res.report['gap_before']:.0%}, "
                          f"{named}, closes {frac:.0%} of the reducible gap"
                          f" [reducible: {'PASS' if ok_red else 'FAIL'}]")

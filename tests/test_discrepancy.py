@@ -296,6 +296,63 @@ def test_effect_outside_the_library_is_unexplained(cartpole):
     assert rep["gp"]["fraction_closed"] > 0.3, rep["gp"]
 
 
+def test_effect_outside_the_library_stays_unexplained_with_stated_noise(cartpole):
+    """With the sensor noise stated, a partial fit of the spring is not 'at the noise
+    floor' (the floor estimate cannot turn a wrong model into an explanation)."""
+    xml = open(CARTPOLE).read().replace('damping="0.1" range', 'damping="0.1" stiffness="3" range')
+    _, meas, _ = _analyse(cartpole, CARTPOLE, [], seed=2, xml=xml)
+    import dataclasses
+
+    rep = dc.analyse(cartpole, meas, dataclasses.replace(CFG, sensor_noise=(1e-3, 1e-2), gp=False)).report
+    assert rep["verdict"] == "unexplained", rep["rounds"]
+    assert rep["effects"] == []
+    fl = rep["noise_floor"]
+    assert not fl["after_at_floor"] and not fl["before_at_floor"], fl
+
+
+def test_noise_floor_predicts_the_oracle_gap_on_native_data(cartpole):
+    """The parametric bootstrap (MJX data of a model + the stated sensor noise) predicts the
+    held-out gap that the exact model leaves on the native-MuJoCo data; with no noise it is
+    zero (the chained replay and the segment replays agree, controls aligned)."""
+    from jaxmdrl.discrepancy._workflow import _heldout_errors
+
+    effect = ("coulomb_friction", "joint:slider", 1.0)
+    res, meas, _ = _analyse(cartpole, CARTPOLE, [effect], seed=1)
+    x = res.extras
+    th = x["theta0"].copy()
+    th[res.lib.find(*effect[:2]).index] = effect[2]
+    e_oracle = float(np.mean(_heldout_errors(x["sim"], th, x["he_chunks"])[0]))
+    e_nominal = float(np.mean(_heldout_errors(x["sim"], x["theta0"], x["he_chunks"])[0]))
+    fl = dc.noise_floor(x["sim"], th, meas, x["held"], x["w"], x["eps"], CFG.max_held_segments,
+                        (1e-3, 1e-2), replicates=6)
+    assert 2 * np.mean(fl.mse) - fl.upper <= e_oracle <= fl.upper, (e_oracle, fl.mse)
+    assert fl.at_floor(e_oracle) and not fl.at_floor(e_nominal)
+    # (at the nominal model: the smooth-friction term reads the last step's acceleration,
+    # which a replay started mid-trajectory does not have)
+    fl0 = dc.noise_floor(x["sim"], x["theta0"], meas, x["held"], x["w"], x["eps"],
+                         CFG.max_held_segments, (0.0, 0.0), replicates=2)
+    assert fl0.gap <= 1e-3 * np.sqrt(e_nominal), (fl0.gap, e_nominal)
+
+
+@pytest.mark.x64
+def test_paired_improvement_matches_a_t_test_on_block_means():
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    traj = np.repeat(np.arange(3), 40)
+    start = np.tile(np.arange(40) * 4, 3)                      # 4-sample stride, H = 10
+    e0 = rng.gamma(2.0, 0.5, 120)
+    ea = e0 - 0.05 + rng.normal(0, 0.2, 120)
+    out = dc.paired_improvement(e0, ea, traj, start, H=10)
+    d = e0 - ea
+    blocks = [d[(traj == n) & (start // 10 == b)].mean() for n in range(3) for b in range(16)
+              if ((traj == n) & (start // 10 == b)).any()]
+    ref = stats.ttest_1samp(blocks, 0.0, alternative="greater")
+    assert out["blocks"] == len(blocks)
+    np.testing.assert_allclose([out["mean_mse_drop"], out["t"], out["p_value"]],
+                               [np.mean(blocks), ref.statistic, ref.pvalue], rtol=1e-10)
+
+
 def test_pendubot_hidden_effect_is_named():
     m = mujoco.MjModel.from_xml_path(PENDUBOT)
     effect = ("gravity_offset", "joint:elbow", 0.1)

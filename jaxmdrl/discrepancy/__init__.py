@@ -16,8 +16,11 @@ Typical use::
 The pieces: the effect library (:data:`EFFECT_NAMES`, :func:`build_library`,
 :func:`apply_to_spec`), the MJX replay with traced effect parameters
 (:class:`Simulator`), the Gauss-Newton/optax fit with intervals (:func:`fit`), the
-localisation statistics (:func:`localise`) and the native-MuJoCo synthesiser
-(:func:`synthesize`). See ``_workflow.py`` for the method.
+localisation statistics (:func:`localise`), the native-MuJoCo synthesiser
+(:func:`synthesize`, its sensor model :func:`add_sensor_noise`) and the noise floor of the
+held-out gap (:func:`noise_floor`, a parametric bootstrap, with the paired held-out test
+:func:`paired_improvement`; used when ``DiscrepancyConfig.sensor_noise`` is stated). See
+``_workflow.py`` for the method.
 """
 
 from jaxmdrl.discrepancy._data import Measured, split, validate
@@ -40,10 +43,11 @@ from jaxmdrl.discrepancy._fit import (
     scale_by_gauss_newton,
     screen,
 )
+from jaxmdrl.discrepancy._floor import NoiseFloor, noise_floor, paired_improvement
 from jaxmdrl.discrepancy._localise import localise
 from jaxmdrl.discrepancy._report import corrected_mjcf, write_outputs
 from jaxmdrl.discrepancy._sim import SimConfig, Simulator, get_simulator
-from jaxmdrl.discrepancy._synth import excitation, synthesize
+from jaxmdrl.discrepancy._synth import add_sensor_noise, excitation, synthesize
 from jaxmdrl.discrepancy._workflow import DiscrepancyConfig, DiscrepancyResult, analyse
 
 __all__ = [
@@ -52,8 +56,9 @@ __all__ = [
     "parse_effect",
     "FitResult", "fit", "screen", "scale_by_gauss_newton", "grid_screen", "fit_line", "probe_grid",
     "localise",
+    "NoiseFloor", "noise_floor", "paired_improvement",
     "corrected_mjcf", "write_outputs",
     "SimConfig", "Simulator", "get_simulator",
-    "excitation", "synthesize",
+    "excitation", "synthesize", "add_sensor_noise",
     "DiscrepancyConfig", "DiscrepancyResult", "analyse",
 ]

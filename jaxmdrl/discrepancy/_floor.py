@@ -99,20 +99,27 @@ def noise_floor(sim, theta: np.ndarray, meas: _data.Measured, held: np.ndarray, 
             k = min(H, T - 1 - t0)
             qpos[r_i, t0 + 1:t0 + 1 + k] = qp[:n_ok, :k]
             qvel[r_i, t0 + 1:t0 + 1 + k] = qv[:n_ok, :k]
+    # a replay that diverged (NaN in float32) is left out, as the replay masks it
+    finite = np.isfinite(qpos).all(axis=(1, 2)) & np.isfinite(qvel).all(axis=(1, 2))
+    qpos[~finite], qvel[~finite] = meas.qpos[rows[~finite]], meas.qvel[rows[~finite]]
     # 2. the sensor
     nq_, nv_ = add_sensor_noise(rng, m, qpos, qvel, sq, sv)
     boot = _as_measured(meas, nq_, nv_, ctrl)
     # 3. the held-out gap, segment for segment as on the measured data
     Nh = len(held)
-    mse = np.zeros(B)
+    mse = np.full(B, np.nan)
     for b in range(B):
         mine = np.arange(b * Nh, (b + 1) * Nh)
+        mine = mine[finite[mine]]
+        if len(mine) == 0:
+            continue
         es = []
         for ch in _data.segments(boot, mine, H, L, S, max_segments, w, eps):
             r = np.asarray(sim.predict(theta, _data.device_chunk(ch))[2], float)
             es.append(np.mean(r[ch["mask"] > 0] ** 2, axis=(1, 2)))
         mse[b] = float(np.mean(np.concatenate(es)))
-    return NoiseFloor(mse, (sq, sv))
+    mse = mse[np.isfinite(mse)]
+    return NoiseFloor(mse if len(mse) else np.array([np.inf]), (sq, sv))
 
 
 def paired_improvement(e_before: np.ndarray, e_after: np.ndarray, traj: np.ndarray,

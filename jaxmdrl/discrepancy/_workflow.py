@@ -19,10 +19,11 @@
    of the held-out gap, or -- when the sensor noise is stated -- if the corrected model's
    held-out gap is at the noise floor (what that noise alone leaves under the corrected
    model, by a parametric bootstrap, :mod:`._floor`) and the corrected model beats the
-   nominal one on the same held-out segments (paired block t-test, p < ``floor_p_value``
-   over the number of candidates whose held-out error was compared;
-   the noise realisation that dominates each gap cancels in the pair) (on a robot with stiff contacts the replay from a noisy measured start state
-   diverges so fast that no model closes most of the raw gap); otherwise, if the H-step residual is predictable from the
+   nominal one on the same held-out segments (paired block t-test, p below
+   ``floor_p_value`` over the number of candidates whose held-out error was compared; the
+   noise realisation that dominates each gap cancels in the pair). On a robot with stiff
+   contacts the replay from a noisy measured start state diverges so fast that no model
+   closes most of the raw gap. Otherwise, if the H-step residual is predictable from the
    state and command on held-out data (random-feature ridge regression, R^2 above
    ``predictable_r2``), ``unexplained`` (effects that helped only in part are listed as
    ``partial_effects``, not claimed), and a GP is fitted to the residual; if not,
