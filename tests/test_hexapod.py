@@ -313,3 +313,25 @@ def test_native_backend_inside_jit_and_vmap():
         np.testing.assert_array_equal(np.asarray(out.duty[k]), np.asarray(want.duty))
         np.testing.assert_array_equal(np.asarray(out.valid[k]), np.asarray(want.valid))
     assert float(out.duty[0, :, 1].max()) == 0.0      # leg 1 removed in the first damage
+
+
+def test_fast_physics_preset_backends_agree():
+    """The GPU preset (3/4 Newton iterations, frictionless belly, scan unroll 4) is a model
+    edit both backends see, and the shipped model is untouched. With an unconverged solver
+    the two implementations agree less than at the XML's settings (measured on these 8
+    random 5-s gaits: 5 within 1 cm, all within 2.8 cm, against 7 of 8 within 1 cm in
+    test_backends_agree): we require half within 1 cm and all within 5 cm. (The scan unroll
+    is left at 1 here: it only costs compile time on a CPU.)"""
+    fast = H.physics_config("fast", unroll=1)
+    m = H.config_model(fast)
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, "torso")
+    assert (m.opt.iterations, m.opt.ls_iterations, int(m.pair_dim[torso])) == (3, 4, 1)
+    assert int(H.load_model().pair_dim[torso]) == 3 and H.load_model().opt.iterations == 4
+    g = np.asarray(H.random_genotypes(jax.random.key(11), 8))
+    a = H.evaluate_outcome(g, backend="mjx", config=fast)
+    b = H.evaluate_outcome(g, backend="native", config=fast)
+    assert np.array_equal(np.asarray(a.valid), np.asarray(b.valid)) and np.all(np.asarray(b.valid))
+    dxy = np.max(np.abs(np.asarray(a.xy, np.float64) - np.asarray(b.xy)), axis=1)
+    assert np.sum(dxy <= 0.01) >= 4 and np.all(dxy <= 0.05), dxy
+    with pytest.raises(UsageError):
+        H.physics_config("fastest")

@@ -38,6 +38,9 @@ def add_arguments(p) -> None:
                    help="evaluations per iteration (default 256 on CPU, 4096 on GPU)")
     p.add_argument("--chunk", type=int, default=None,
                    help="iterations per compiled call and per checkpoint")
+    p.add_argument("--physics", choices=("default", "fast"), default="default",
+                   help="hexapod physics: the XML's solver settings, or the GPU preset "
+                        "(3/4 Newton iterations, frictionless torso contact; ~1.4x on an H100)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variation", choices=("isoline", "gaussian"), default="isoline")
     p.add_argument("--iso-sigma", type=float, default=0.01)
@@ -46,7 +49,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def hexapod_evaluator(task: str, backend: str):
+def hexapod_evaluator(task: str, backend: str, physics: str = "default"):
     """``(evaluate, host)``: the evaluation function of a MAP-Elites task and whether it
     must run on the host (native MuJoCo) rather than inside jit (MJX)."""
     from jaxmdrl.envs import hexapod
@@ -55,7 +58,7 @@ def hexapod_evaluator(task: str, backend: str):
     spec = TASKS[task]
     backend = resolve_backend(backend)
     if backend == "mjx":
-        fn = hexapod.evaluate_fn(hexapod.HexapodConfig(episode_s=spec["episode_s"]))
+        fn = hexapod.evaluate_fn(hexapod.physics_config(physics, episode_s=spec["episode_s"]))
         intact = hexapod.intact()
 
         def evaluate(genotypes):
@@ -68,7 +71,8 @@ def hexapod_evaluator(task: str, backend: str):
 
     def evaluate_host(genotypes):
         return hexapod.evaluate(genotypes, None, backend="native",
-                                episode_s=spec["episode_s"], task=spec["env_task"])
+                                episode_s=spec["episode_s"], task=spec["env_task"],
+                                physics=physics)
 
     return evaluate_host, True, backend
 
@@ -88,7 +92,7 @@ def run(args) -> int:
     check(batch >= 1, f"--batch must be >= 1, got {batch}")
     chunk = args.chunk or (20 if gpu else 4)
     spec = TASKS[args.task]
-    evaluate, host, backend = hexapod_evaluator(args.task, args.backend)
+    evaluate, host, backend = hexapod_evaluator(args.task, args.backend, args.physics)
     iterations = max(1, math.ceil(args.evals / batch))
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
     config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
@@ -97,7 +101,7 @@ def run(args) -> int:
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
-            "backend": backend, "env_task": spec["env_task"],
+            "backend": backend, "env_task": spec["env_task"], "physics": args.physics,
             "command": "jaxmdrl map-elites " + " ".join(sys.argv[2:]) if len(sys.argv) > 2
             else "jaxmdrl map-elites"}
     if not args.resume and os.path.exists(args.out):

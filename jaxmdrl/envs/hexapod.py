@@ -110,6 +110,26 @@ class HexapodConfig:
         return int(round(self.episode_s / float(load_model().opt.timestep)))
 
 
+# The GPU preset for maps at scale: Newton 3 iterations / 4 line-search steps, a
+# frictionless torso-floor contact (condim 1), 4 steps per scan iteration. Measured:
+# 10,060 five-second evaluations/s on one H100 at B = 32,768 against 7,201 for the XML's
+# settings (bench/results/h100-2026-12-12/hexapod_solver_sweep_session3.json); on 600
+# gaits of the shipped map (native MuJoCo) all stay valid and the 5-s distance moves by a
+# median 1.8 cm for the 300 best (corr 0.83; a 1 % tibia change moves them 0.7 cm) and
+# 1.1 cm for 300 others (corr 0.98). MJX and MuJoCo C agree less with the unconverged
+# solver (8 random gaits: 5 within 1 cm, all within 2.8 cm; 7 of 8 within 1 cm at the XML's
+# settings). A map built with it is a map of that physics: adapt with the same preset.
+FAST_PHYSICS = {"solver_iterations": 3, "ls_iterations": 4, "torso_condim": 1, "unroll": 4}
+PHYSICS = ("default", "fast")
+
+
+def physics_config(physics: str = "default", **kwargs) -> "HexapodConfig":
+    """``HexapodConfig`` of a named physics preset (``"default"``: the XML; ``"fast"``:
+    :data:`FAST_PHYSICS`), with other fields from ``kwargs``."""
+    check(physics in PHYSICS, f"unknown physics {physics!r}; use one of {PHYSICS}")
+    return HexapodConfig(**{**(FAST_PHYSICS if physics == "fast" else {}), **kwargs})
+
+
 @functools.lru_cache(maxsize=8)
 def config_model(config: "HexapodConfig") -> mujoco.MjModel:
     """The intact ``MjModel`` with the config's physics options applied (cached)."""
@@ -426,7 +446,7 @@ def evaluate_outcome(genotypes, damage: Damage | str | None = None, backend: str
 
 
 def evaluate(genotypes, damage: Damage | str | None = None, backend: str = "auto",
-             episode_s: float = 5.0, task: str = "duty"):
+             episode_s: float = 5.0, task: str = "duty", physics: str = "default"):
     """Evaluate B gaits: ``(fitness [B], descriptors [B, D], valid [B])``.
 
     Args:
@@ -436,9 +456,11 @@ def evaluate(genotypes, damage: Damage | str | None = None, backend: str = "auto
       episode_s: episode length [s] (static: each value compiles once).
       task: "duty" -> fitness = forward distance [m], descriptors = 6-D duty factor (IT&E);
             "xy"   -> fitness = RTE arc criterion [rad, <= 0], descriptors = final x-y [m].
+      physics: "default" (the XML) or "fast" (:data:`FAST_PHYSICS`, the GPU preset).
     """
     check(task in TASKS, f"unknown task {task!r}; use one of {TASKS}")
-    o = evaluate_outcome(genotypes, damage, backend=backend, episode_s=episode_s)
+    o = evaluate_outcome(genotypes, damage, backend=backend,
+                         config=physics_config(physics, episode_s=episode_s))
     if task == "duty":
         return o.forward, o.duty, o.valid
     return o.arc, o.xy, o.valid
