@@ -3,9 +3,8 @@ contacts): data generated with NATIVE MuJoCo from an edited copy of
 jaxmdrl/envs/assets/hexapod.xml (whatever its servo gains are at test time); the workflow
 runs on the unedited model.
 
-Small data (6 trajectories x 60 samples, one 32-segment chunk each for training and
-held-out, a few candidates) so that the file is one MJX compile (~40 s CPU) plus a few
-seconds per case; bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and
+Small data (6 x 60 samples noise-free, 16 x 120 with noise; 32 training segments, a few
+candidates) so that the file is one MJX compile (~40 s CPU) plus ~15 s and ~60 s; bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and
 viscous_damping at full size, and ``--floors`` measures the floors quoted below.
 
 Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
@@ -33,11 +32,18 @@ Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
      the noise-free oracle already leaves 9 %, chaos);
    - start-state estimates from the samples around it (local polynomial fits of positions
      and velocities) make it worse: at 33 Hz the servo (pole at kv/armature ~ 200 /s)
-     and the contacts are not smooth over a few samples.
+     and the contacts are not smooth over a few samples;
+   - subtracting the spread of an ensemble of replays from re-noised start states
+     over-subtracts (the members start off the contact-consistent states the robot is in).
 
-   The test checks what the data can show: the effect is named with its target (claimed
-   or partial), its value is within 20 %, and it closes >= 80 % of the REDUCIBLE gap,
-   (gap_before - gap_after) / (gap_before - gap_oracle).
+   What the workflow can show instead, with the noise stated (``sensor_noise``): the effect
+   is named with its target, its value is within 20 %, the verdict is "explained" because
+   the corrected model's held-out gap is AT THE NOISE FLOOR (a parametric bootstrap of its
+   own MJX data with that noise, whose interval must also contain the oracle's gap on the
+   native data) and it beats the nominal model on the same held-out segments (paired
+   block t-test, >= 40 blocks, p < 0.01 / candidates compared), and it closes >= 80 % of
+   the REDUCIBLE gap, (gap_before - gap_after) / (gap_before - gap_oracle). This case uses
+   16 trajectories x 120 samples (5 held out) for the power of the paired test.
 """
 
 from __future__ import annotations
