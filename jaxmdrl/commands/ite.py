@@ -82,7 +82,8 @@ def run(args) -> int:
         print(f"evaluating the map's {int(archive.filled.sum())} gaits on "
               f"{len(missing)} damaged robot(s) ({backend}) for the oracle ...", flush=True)
         for d in missing:
-            tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s)
+            tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s,
+                                         physics=meta.get("physics", "default"))
         ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
     t1 = time.perf_counter()
     summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,

@@ -200,9 +200,11 @@ def adapt_host(key: jax.Array, archive: MapElitesArchive, evaluate: Callable,
 
 
 def oracle_table(archive: MapElitesArchive, damage, backend: str = "auto",
-                 episode_s: float = 5.0, batch: int = 1024) -> np.ndarray:
+                 episode_s: float = 5.0, batch: int = 1024,
+                 physics: str = "default") -> np.ndarray:
     """Distance ``[C]`` of every filled cell's gait on the robot with ``damage`` (empty
-    cells -inf, invalid episodes 0 m): the oracle and the trial lookup table."""
+    cells -inf, invalid episodes 0 m): the oracle and the trial lookup table. ``physics``:
+    the hexapod preset the map was built with (``hexapod.PHYSICS``)."""
     from jaxmdrl.envs import hexapod
 
     filled = np.flatnonzero(np.asarray(archive.filled))
@@ -211,7 +213,7 @@ def oracle_table(archive: MapElitesArchive, damage, backend: str = "auto",
     vals = []
     for s in range(0, len(filled), batch):
         f, _, v = hexapod.evaluate(genotypes[s:s + batch], damage, backend=backend,
-                                   episode_s=episode_s, task="duty")
+                                   episode_s=episode_s, task="duty", physics=physics)
         vals.append(np.where(np.asarray(v), np.asarray(f, np.float64), 0.0))
     if vals:
         out[filled] = np.concatenate(vals)
