@@ -15,8 +15,8 @@ Full mode uses the command's defaults, the settings measured to solve (see
 ``jaxmdrl.methods.blackdrops.BlackDropsConfig``): CMA-ES lambda0 = 64, 4 model rollouts per
 evaluation, 6000 evaluations, UH by sigma, the first optimisation from small weights
 (+/- 0.5), the policy seeing the learned observation noise in model rollouts; 4 learned
-episodes (20 s of interaction). On a GPU full mode raises the budget to 24000
-evaluations, towards the reference's run-to-convergence CMA-ES (``--max-evals`` sets it).
+episodes (20 s of interaction); ``--max-evals`` raises the budget towards the
+reference's run-to-convergence CMA-ES.
 """
 
 from __future__ import annotations
@@ -123,10 +123,10 @@ def main():
     E = args.episodes or (1 if args.quick else 4)
     # full mode: the command's defaults (the solving settings); quick mode: a small CI-size
     # run (lambda0 16, one rollout, 600 evaluations)
-    # on a GPU full mode gives CMA-ES 4x the CPU default (24000 evaluations of 4 rollouts),
-    # a step towards the reference's run-to-convergence budget; on the exact model that
-    # budget found a robust swing-up from 3 of 3 starts against 2 of 3 at 6000
-    evals = args.max_evals or (600 if args.quick else (24000 if gpu else None))
+    # full mode: the CPU default budget on every device, so CPU and GPU rows compare (3x
+    # the budget, 18000 evaluations, solved 1 of 4 analytic replicates at 20 s: the
+    # optimiser's local optima, not the budget, are the limit there)
+    evals = args.max_evals or (600 if args.quick else None)
     popsize = args.popsize or (16 if args.quick else None)
     rollouts = args.rollouts or (1 if args.quick else None)
     ppo_steps = args.ppo_steps or (10_000 if args.quick else (2_000_000 if gpu else 300_000))
