@@ -90,8 +90,9 @@ class BlackDropsConfig:
     fit (``prior="mi"``).
 
     The defaults (lambda0 64, R = 4, 6000 evaluations, no uncertainty handling, start in
-    +/- 0.5, answer picked by 32 fresh rollouts) are the measured solving settings for the
-    cart-pole on a 2-core CPU budget. The reference (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets
+    +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the cart-pole on
+    a 2-core CPU budget (10 MJX replicates, 20 s of interaction: 2 solved, median return
+    13.4 of ~31, ~10 min; not yet the reference's median 16-20 s). The reference (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets
     a lambda-16 UH-CMA-ES on single rollouts run to convergence (up to 900 (D + 3)^2
     evaluations, ~10^5-10^6, hence its 8-12 cores); within 6000 evaluations UH's step-size
     increase keeps the run from converging (exact model, 3 seeds: best-seen policies at
