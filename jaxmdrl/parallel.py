@@ -45,7 +45,8 @@ def request_cpu_devices(n: int | None = None) -> bool:
              else os.cpu_count() or 1)
     n = int(n)
     flags = os.environ.get("XLA_FLAGS", "")
-    if n <= 1 or "xla_force_host_platform_device_count" in flags or xla_bridge._backends:
+    if (n <= 1 or "xla_force_host_platform_device_count" in flags
+            or xla_bridge.backends_are_initialized()):
         return False
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
     return True
