@@ -88,8 +88,7 @@ SWEEP = {"it4-ls6": {}, "it4-ls4": {"ls_iterations": 4},
          "it4-ls6-unroll4": {"unroll": 4},
          "it4-ls6-torso-condim1": {"torso_condim": 1},
          "it3-ls4-torso-condim1": {"solver_iterations": 3, "ls_iterations": 4, "torso_condim": 1},
-         "it3-ls4-torso-condim1-unroll4": {"solver_iterations": 3, "ls_iterations": 4,
-                                           "torso_condim": 1, "unroll": 4},
+         "it3-ls4-torso-condim1-unroll4": H.FAST_PHYSICS,   # the shipped GPU preset
          "it2-ls4": {"solver_iterations": 2, "ls_iterations": 4},
          "it3-ls4-no-torso-contact-unroll2": {"solver_iterations": 3, "ls_iterations": 4,
                                               "torso_contact": False, "unroll": 2}}

@@ -104,11 +104,11 @@ def run(args) -> int:
     state = jax.device_get(
         jax.jit(jax.vmap(lambda k, m: rte.init(k, world, rep, config, m)))(goal_keys, methods))
 
+    mesh = parallel.batch_mesh("auto" if args.devices == "auto" else "one")
     run_chunks = parallel.batch_map(
         jax.vmap(lambda k, s: rte.run_chunk(k, s, world, rep, execute, config, args.chunk)),
-        "auto" if args.devices == "auto" else "one")
-
-    n_dev = parallel.num_shards(parallel.batch_mesh("auto" if args.devices == "auto" else "one"))
+        mesh)
+    n_dev = parallel.num_shards(mesh)
     group = min(-(-args.group // n_dev) * n_dev, -(-3 * R // n_dev) * n_dev)
 
     # every replicate's own key (action t uses fold_in(key, t), as in rte.run), kept as raw

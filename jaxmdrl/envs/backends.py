@@ -77,7 +77,8 @@ class RolloutSpec:
       qpos0, qvel0: initial state [nq], [nv]; default the model's ``qpos0`` and zeros.
       chunk: native backend: rollouts per ``mujoco.rollout`` call (bounds host memory).
       unroll: MJX backend: physics steps per ``lax.scan`` iteration (``mjx-testspeed
-        --unroll``); changes speed and compile time only, not the result.
+        --unroll``); the same arithmetic, but XLA may fuse it differently, and float32
+        rounding differences grow through contacts over a long episode.
     """
 
     model: mujoco.MjModel

@@ -93,7 +93,7 @@ class HexapodConfig:
       torso_contact: keep the torso-floor contact pair (False only for speed studies).
       torso_condim: contact dimensionality of the torso-floor pair (None: the XML's 3;
         1 = frictionless belly, a speed study).
-      unroll: MJX physics steps per scan iteration (speed only; see ``RolloutSpec``).
+      unroll: MJX physics steps per scan iteration (for speed; see ``RolloutSpec``).
     """
 
     episode_s: float = static_field(default=5.0)
