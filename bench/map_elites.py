@@ -185,8 +185,13 @@ def main() -> None:
     p.add_argument("--no-hexapod", action="store_true", help="skip the hexapod rows")
     p.add_argument("--ite", action="store_true",
                    help="also time IT&E with MJX inside jit (default on a GPU, not --quick)")
+    p.add_argument("--ite-only", action="store_true", help="only the IT&E rows")
     args = p.parse_args()
     rec = Recorder("map_elites", quick=args.quick, peers=("ribs", "qdax"))
+    if args.ite_only:
+        ite_rows(rec, seeds=10)
+        rec.finish(args.json)
+        return
     if args.devices == "all":
         multi_device_rows(rec, args.quick)
     gpu = jax.devices()[0].platform != "cpu"
