@@ -117,11 +117,26 @@ def oracle_gap(res, effects) -> float | None:
     return float(np.sqrt(np.mean(e)))
 
 
+def exact_confounds(rep) -> dict:
+    """{(name, target): fitted value} of the effects the report names as the exact confound of
+    one it chose (same residual signature, Jacobian cosine >= 0.99, held-out gap within 5 %:
+    e.g. a slider's armature and the mass of the body it alone carries, which enter the
+    dynamics identically). The judges count such an effect as named, at the partner's value:
+    no data can tell the two apart, and the report says so."""
+    return {tuple(c["effects"][1].split(":", 1)): c["values"][1] for c in rep["confounded"]
+            if c.get("jacobian_cosine", 0.0) >= 0.99 and "values" in c}
+
+
+def _named(found: dict, rep) -> dict:
+    return {**exact_confounds(rep), **found}
+
+
 def judge_reducible(rep, effects, gap_or) -> tuple[bool, float, str]:
     """Named right and within 20 % (also as a partial effect), and >= 80 % of the
     reducible gap (gap_before - gap_oracle) closed by the named effects."""
     found = {(e["name"], e["target"]): e["value"] for e in rep["effects"] + rep["partial_effects"]}
     ok = len(found) == len(effects)
+    found = _named(found, rep)
     notes = []
     for name, target, value in effects:
         v = found.get((name, target))
@@ -140,6 +155,7 @@ def judge_floor(rep, effects) -> bool:
     found = {(e["name"], e["target"]): e["value"] for e in rep["effects"]}
     ok = rep["verdict"] == "explained" and fl is not None and fl["after_at_floor"] \
         and len(found) == len(effects)
+    found = _named(found, rep)
     for name, target, value in effects:
         v = found.get((name, target))
         ok &= v is not None and abs(v - value) <= 0.2 * abs(value)
@@ -192,9 +208,13 @@ def judge(rep, effects) -> tuple[bool, str]:
         return ok, f"{rep['verdict']}, gp closes {rep.get('gp', {}).get('fraction_closed', 0):.0%}"
     found = {(e["name"], e["target"]): e["value"] for e in rep["effects"]}
     ok = rep["verdict"] == "explained" and len(found) == len(effects)
+    partner = exact_confounds(rep)
     notes = []
     for name, target, value in effects:
         v = found.get((name, target))
+        if v is None and (name, target) in partner:
+            v = partner[(name, target)]
+            notes.append(f"{name}:{target} named as the exact confound of the chosen effect")
         if v is None:
             ok = False
             notes.append(f"{name}:{target} missed")

@@ -264,6 +264,27 @@ def test_cartpole_hidden_effect_is_named(cartpole, effect):
     _check_explained(res.report, [effect])
 
 
+def test_exactly_confounded_pair_is_reported_with_both_values(cartpole):
+    """Armature on the slider and the cart's mass enter the dynamics identically (both add to
+    the slider's diagonal of M only; gravity is normal to the slider): the report picks one,
+    names the other as its confound (Jacobian cosine ~1, held-out gaps within 5 %) and gives
+    both fitted values, which agree with the hidden armature through m_cart + armature."""
+    hidden = 0.3
+    res, _, _ = _analyse(cartpole, CARTPOLE, [("armature", "joint:slider", hidden)], seed=1)
+    rep = res.report
+    pair = {"armature:joint:slider", "body_mass:body:cart"}
+    assert rep["verdict"] == "explained" and len(rep["effects"]) == 1, rep["rounds"]
+    chosen = rep["effects"][0]
+    assert f"{chosen['name']}:{chosen['target']}" in pair
+    conf = [c for c in rep["confounded"] if set(c["effects"]) == pair]
+    assert len(conf) == 1 and conf[0]["jacobian_cosine"] >= 0.99, rep["confounded"]
+    values = dict(zip(conf[0]["effects"], conf[0]["values"]))
+    m_cart = float(cartpole.body("cart").mass[0])
+    assert abs(values["armature:joint:slider"] - hidden) <= 0.2 * hidden, values
+    assert abs(values["body_mass:body:cart"] - (m_cart + hidden)) <= 0.2 * hidden, values
+    assert rep["gap_after"] <= 0.2 * rep["gap_before"]
+
+
 def test_localisation_points_at_the_signature(cartpole):
     """Coulomb friction on the slider: the slider's top regressor is sign(qvel), with a
     significant velocity-sign regime (Welch t), and the mean residual opposes the motion."""

@@ -305,6 +305,8 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
             if close < 0.05:
                 confounded.append({
                     "effects": [best["cand"].key, f["cand"].key],
+                    "values": [float(best["fit"].values[-1]), float(f["fit"].values[-1])],
+                    "units": [best["cand"].unit, f["cand"].unit],
                     "heldout_gap": [float(np.sqrt(np.mean(best["e"]))), float(np.sqrt(np.mean(f["e"])))],
                     "jacobian_cosine": round(cos, 4),
                     "separate_by": _effects.separating_excitation(best["cand"].name, f["cand"].name)})
