@@ -27,7 +27,8 @@ from jaxmdrl.methods.pgella import make_experiment
 
 def experiment_row(rec, model, robots, trials, pg_iters, more_iters):
     sample_tasks, rollout, theta0 = cmd.make_model(model)
-    cfg = cmd.experiment_config(robots=robots, pg_iters=pg_iters, more_iters=more_iters)
+    cfg = cmd.experiment_config(robots=robots, pg_iters=pg_iters, more_iters=more_iters,
+                                step_size=cmd.STEP_SIZE[model])
     fn = jax.jit(jax.vmap(make_experiment(sample_tasks, rollout, theta0, cfg)))
     keys = jax.random.split(jax.random.key(0), trials)
     compile_s, run_s, res = time_compiled(fn, keys, repeats=1)

@@ -26,6 +26,11 @@ NAME = "pgella"
 HELP = "Lifelong PG (PG-ELLA) vs PG on a fleet of robots with angular-velocity disturbances."
 
 MODELS = ("unicycle", "diffdrive")
+# FD learning rate per model (the seed's delta = 1e-6 gives flat curves, see
+# jaxmdrl.methods.pgella). On the MJX robot 0.02 overshoots (measured on an H100, 20 robots x
+# 6 trials, seed 0: a third of the robots' FD iterations lowered their return, ~200 of 9,480
+# by more than 0.01 m), so the fleet means of PG and PG-ELLA crossed at 4 of 80 iterations.
+STEP_SIZE = {"unicycle": 0.02, "diffdrive": 0.01}
 TEST_ITERS = (0, 20)
 
 
@@ -144,7 +149,8 @@ def add_arguments(parser) -> None:
     a("--k", type=int, default=8, help="columns of the basis L (seed: 8)")
     a("--mu", type=float, default=1e-3, help="Lasso sparsity weight (seed: 1e-3)")
     a("--lam", type=float, default=1e-8, help="ridge on L (seed: 1e-8)")
-    a("--step-size", type=float, default=0.02, help="FD learning rate")
+    a("--step-size", type=float, default=None,
+      help="FD learning rate (default: " + ", ".join(f"{m} {v}" for m, v in STEP_SIZE.items()) + ")")
     a("--perturbation", type=float, default=0.05, help="FD perturbation std")
     a("--action-noise", type=float, default=1e-3, help="policy noise sigma (seed: 1e-3)")
     a("--rollouts", type=int, default=15, help="rollouts per FD iteration (seed: 15)")
@@ -159,6 +165,8 @@ def add_arguments(parser) -> None:
 def _validate(args) -> None:
     check(args.model in MODELS,
           f"unknown --model {args.model!r}; choose one of {', '.join(MODELS)}")
+    if args.step_size is None:
+        args.step_size = STEP_SIZE[args.model]
     check(args.hessian in ("identity", "pg"),
           f"--hessian must be identity or pg, not {args.hessian!r}")
     check(args.robots >= 2, "--robots must be at least 2 (the paired test needs pairs)")
