@@ -27,9 +27,11 @@ HELP = "Lifelong PG (PG-ELLA) vs PG on a fleet of robots with angular-velocity d
 
 MODELS = ("unicycle", "diffdrive")
 # FD learning rate per model (the seed's delta = 1e-6 gives flat curves, see
-# jaxmdrl.methods.pgella). On the MJX robot 0.02 overshoots (measured on an H100, 20 robots x
-# 6 trials, seed 0: a third of the robots' FD iterations lowered their return, ~200 of 9,480
-# by more than 0.01 m), so the fleet means of PG and PG-ELLA crossed at 4 of 80 iterations.
+# jaxmdrl.methods.pgella). On the MJX robot 0.02 overshoots. Measured on an H100, 20 robots x
+# 6 trials: at 0.02 (seed 0) a third of the robots' FD iterations lowered their return and
+# ~200 of 9,480 lost more than 0.01 m, so the fleet means of PG and PG-ELLA crossed at 4 of
+# 80 iterations; at 0.01 (seed 1) 22 % lowered it, 27 lost more than 0.01 m, and PG-ELLA
+# stayed above PG at every iteration (seeds 0 and 1).
 STEP_SIZE = {"unicycle": 0.02, "diffdrive": 0.01}
 TEST_ITERS = (0, 20)
 
