@@ -61,6 +61,42 @@ def test_mean_model_rollout_matches_numpy_loop():
     np.testing.assert_allclose(float(got), total, rtol=1e-3, atol=1e-4)
 
 
+def test_model_fitted_and_rolled_out_on_the_valid_rows_only_is_the_same_model():
+    # the driver fits the GP on the rows the data can hold by an episode and rolls out a
+    # model cut to them: the likelihood it maximises is that of the full-capacity data,
+    # the fit reaches as good an optimum (float32 L-BFGS paths differ in the flat
+    # directions), and the cut model predicts / rolls out as a GP conditioned on exactly
+    # those rows
+    task = CartPole(backend="analytic", horizon_s=1.5)  # 15 steps
+    cfg = bd.BlackDropsConfig(task=task, episodes=4).validate()  # capacity 75
+    state, _ = bd.init(jax.random.key(31), cfg)
+    state, _ = bd.run_on_system(jax.random.key(32), cfg, state, random=True)  # 30 rows
+    data = state.data
+    rows = bd._first_rows(data, 30)
+    ref_data = gp.data_from_arrays(data.X[:30], data.Y[:30])
+    p0 = state.gp_params
+    lml = [gp.log_marginal_likelihood(p0, d) for d in (data, rows, ref_data)]
+    np.testing.assert_allclose(lml[1], lml[0], rtol=1e-5)
+    np.testing.assert_allclose(lml[2], lml[0], rtol=1e-5)
+    fit = jax.jit(bd.fit_model, static_argnums=(1, 3))
+    s_full, full, lml_full = fit(jax.random.key(33), cfg, state, None)
+    _, _, lml_cut = fit(jax.random.key(33), cfg, state, 30)
+    assert float(lml_full) > float(jnp.sum(lml[0])) + 10.0  # the fit did climb
+    np.testing.assert_allclose(lml_cut, lml_full, rtol=2e-3)
+    cut = bd.truncate_model(cfg, full, 30)
+    assert cut.data.X.shape[0] == 30 and full.data.X.shape[0] == 75
+    Zq = jax.random.normal(jax.random.key(34), (50, 6))
+    for got, want in zip(gp.predict(cut, Zq), gp.predict(full, Zq)):  # float32 sums of
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)  # large, cancelling alpha
+    # at the (well-conditioned) initial hyper-parameters: as conditioned on the 30 rows
+    cut0 = bd.truncate_model(cfg, gp.condition(p0, data), 30)
+    for got, want in zip(gp.predict(cut0, Zq), gp.predict(gp.condition(p0, ref_data), Zq)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    theta = cfg.policy.random_params(jax.random.key(35), 0.5)[None]
+    ret = [bd.model_returns(jax.random.key(36), cfg, m, theta) for m in (cut, full)]
+    np.testing.assert_allclose(ret[0], ret[1], rtol=1e-4, atol=1e-5)
+
+
 def test_policy_observation_noise_in_rollouts_matches_the_system():
     # On the system the policy sees s + N(0, 0.01^2). The GP learns the noise of a state
     # change (two observations), so the rollouts give the policy sigma_n / sqrt(2): fitted

@@ -236,17 +236,30 @@ def episode_data(task: EpisodicTask, ep: Episode):
     return Z, ep.obs[1:] - ep.obs[:-1]
 
 
-def fit_model(key, config: BlackDropsConfig, state: BlackDropsState):
+def _first_rows(data: gp.GPData, rows: int | None) -> gp.GPData:
+    """``data`` cut to its first ``rows`` rows (static; None or >= capacity: unchanged)."""
+    if rows is None or rows >= data.capacity:
+        return data
+    return gp.GPData(data.X[:rows], data.Y[:rows],
+                     jnp.minimum(data.count, rows).astype(data.count.dtype))
+
+
+def fit_model(key, config: BlackDropsConfig, state: BlackDropsState, rows: int | None = None):
     """Model learning: fit the prior/GP on ``state.data``.
 
     Returns ``(state, model, lml)`` where ``model`` is a :class:`jaxmdrl.gp.GPPosterior`
     (or, for ``prior="mi"``, the fitted ``log_phi``) and ``lml`` the summed log marginal
-    likelihood (the negative one-step squared error for ``"mi"``).
+    likelihood (the negative one-step squared error for ``"mi"``). ``rows`` (static, >= the
+    data count): fit the hyper-parameters on the first ``rows`` data rows only, the same
+    likelihood (padding is masked) at O(rows^3) instead of O(C^3) per step; the returned
+    posterior is conditioned on the whole capacity.
     """
     if config.prior == "mi":
-        log_phi, err = fit_model_identification(state.data, config, state.log_phi)
+        log_phi, err = fit_model_identification(_first_rows(state.data, rows), config,
+                                                state.log_phi)
         return state.replace(log_phi=log_phi), log_phi, -err
-    params, info = gp.fit(key, state.gp_params, state.data, _fit_config(config))
+    params, info = gp.fit(key, state.gp_params, _first_rows(state.data, rows),
+                          _fit_config(config))
     post = gp.condition(params, state.data)
     log_phi = params.mean.phi if config.prior in ("fixed", "gpmi") else state.log_phi
     return state.replace(gp_params=params, log_phi=log_phi), post, jnp.sum(info.lml)
@@ -276,6 +289,19 @@ def fit_model_identification(data: gp.GPData, config: BlackDropsConfig, log_phi0
 
     (lp, _), _ = jax.lax.scan(step, (log_phi0, opt.init(log_phi0)), None, length=config.mi_steps)
     return lp, loss(lp)
+
+
+def truncate_model(config: BlackDropsConfig, model, rows: int):
+    """The same model on the first ``rows`` data rows only (static; ``rows`` >= the data
+    count). Padding rows are masked and the Cholesky factor is the identity on them, so
+    the leading blocks of the factor, its inverse and ``alpha`` are the posterior of the
+    valid rows: predictions are unchanged (to rounding) while a rollout step costs
+    O(rows^2) instead of O(C^2) per query (the variance's ``L^-1 k``). ``prior="mi"``
+    models have no data and are returned as they are."""
+    if config.prior == "mi" or rows >= model.data.capacity:
+        return model
+    return model.replace(data=_first_rows(model.data, rows), chol=model.chol[:, :rows, :rows],
+                         chol_inv=model.chol_inv[:, :rows, :rows], alpha=model.alpha[:, :rows])
 
 
 def model_predict(config: BlackDropsConfig, model, Zq):
@@ -493,6 +519,12 @@ class ReplicatedRun:
     ``phases`` are compiled ahead of time (:attr:`compile_s`), so the wall times of model
     learning, policy optimisation and the system episode are measured apart, per episode,
     for the whole batch of replicates. :meth:`episodes` yields one dict per episode.
+
+    Unlike :func:`run` (one scan at the full data capacity C), the optimisation of learned
+    episode e fits and rolls out the model on the ``e T`` rows the data can hold by then
+    (``fit_model(rows=...)``, :func:`truncate_model`), compiled once per episode: the same
+    model, at O((e T)^3) instead of O(C^3) per fit step and O((e T)^2) instead of O(C^2)
+    per GP query.
     """
 
     def __init__(self, config: BlackDropsConfig, key, replicates: int):
@@ -510,27 +542,51 @@ class ReplicatedRun:
         self.init_s = time.perf_counter() - t0
         self.first = rec
         fit_v = jax.jit(jax.vmap(lambda k, s: fit_model(k, config, s)))
-        opt_v = jax.jit(jax.vmap(lambda k, s, m: optimise_policy(k, config, s, m)))
         run_v = jax.jit(jax.vmap(lambda k, s: run_on_system(k, config, s)))
         k = jax.random.split(jax.random.key(0), replicates)
         t0 = time.perf_counter()
-        self._fit = fit_v.lower(k, self.state).compile()
-        _, model_shape, _ = jax.eval_shape(fit_v, k, self.state)
-        self._opt = opt_v.lower(k, self.state, model_shape).compile()
+        _, self._model_shape, _ = jax.eval_shape(fit_v, k, self.state)
         self._run = run_v.lower(k, self.state).compile()
+        self._phases = {}
         self.compile_s = time.perf_counter() - t0
+        self._compile_phases(1)
+
+    def _rows(self, episode: int) -> int:
+        """Data rows the optimisation of learned episode ``episode`` (1-based) can use:
+        the random episode and the ``episode - 1`` learned ones before it."""
+        return min(episode * self.config.task.horizon, self.config.capacity)
+
+    def _compile_phases(self, episode: int):
+        """Model learning and policy optimisation for the data size of ``episode``,
+        compiled once per size (``fit_model(rows=...)``, :func:`truncate_model`); the
+        compile time is added to :attr:`compile_s`. Returns ``(fit, opt)``."""
+        import time
+
+        rows = self._rows(episode)
+        if rows not in self._phases:
+            config = self.config
+            fit_v = jax.jit(jax.vmap(lambda k, s: fit_model(k, config, s, rows)))
+            opt_v = jax.jit(jax.vmap(lambda k, s, m: optimise_policy(
+                k, config, s, truncate_model(config, m, rows))))
+            k = jax.random.split(jax.random.key(0), self.R)
+            t0 = time.perf_counter()
+            self._phases[rows] = (fit_v.lower(k, self.state).compile(),
+                                  opt_v.lower(k, self.state, self._model_shape).compile())
+            self.compile_s += time.perf_counter() - t0
+        return self._phases[rows]
 
     def episodes(self):
         import time
 
-        for _ in range(self.config.episodes):
+        for episode in range(1, self.config.episodes + 1):
+            fit, opt = self._compile_phases(episode)
             self._key, kf, ko, kr = jax.random.split(self._key, 4)
             kf, ko, kr = (jax.random.split(k, self.R) for k in (kf, ko, kr))
             t0 = time.perf_counter()
-            state, model, lml = self._fit(kf, self.state)
+            state, model, lml = fit(kf, self.state)
             jax.block_until_ready((state, model))
             t1 = time.perf_counter()
-            state, res = self._opt(ko, state, model)
+            state, res = opt(ko, state, model)
             jax.block_until_ready(state)
             t2 = time.perf_counter()
             state, ep = self._run(kr, state)
