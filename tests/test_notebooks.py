@@ -1,11 +1,27 @@
-"""Every notebook in notebooks/ executes top to bottom at small size (JAXMDRL_SMALL=1)."""
+"""Every notebook in notebooks/ executes top to bottom at small size (JAXMDRL_SMALL=1).
+
+The kernels use the suite's persistent compilation cache (tests/conftest.py), so a rerun
+reuses the programs a notebook compiled before instead of compiling them again."""
 
 import glob
 import os
 
+import jax
 import pytest
 
 NOTEBOOKS = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "notebooks", "*.ipynb")))
+
+
+def _kernel_env():
+    env = dict(os.environ, JAXMDRL_SMALL="1")
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:  # read by jax in the kernel at import (JAX_<FLAG NAME> environment variables)
+        env.update(JAX_COMPILATION_CACHE_DIR=cache,
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(
+                       jax.config.jax_persistent_cache_min_compile_time_secs),
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=str(
+                       jax.config.jax_persistent_cache_min_entry_size_bytes))
+    return env
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[os.path.basename(p) for p in NOTEBOOKS])
@@ -18,7 +34,7 @@ def test_notebook_executes(path, tmp_path):
         nb, timeout=900, kernel_name="python3",
         resources={"metadata": {"path": str(tmp_path)}},
     )
-    client.execute()
+    client.execute(env=_kernel_env())
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors
