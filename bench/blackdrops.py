@@ -11,12 +11,14 @@ carries no peer value.
     python bench/blackdrops.py --json out.json             # 10 replicates (GPU: 32), 4 episodes
     python bench/blackdrops.py --ppo-only 9.6 --json p.json  # only PPO, to a given reward
 
-Full mode uses the command's defaults, the settings measured to solve (see
-``jaxmdrl.methods.blackdrops.BlackDropsConfig``): CMA-ES lambda0 = 64, 4 model rollouts per
-evaluation, 6000 evaluations, UH by sigma, the first optimisation from small weights
-(+/- 0.5), the policy seeing the learned observation noise in model rollouts; 4 learned
-episodes (20 s of interaction); ``--max-evals`` raises the budget towards the
-reference's run-to-convergence CMA-ES.
+Full mode uses the command's defaults (see ``jaxmdrl.methods.blackdrops.BlackDropsConfig``):
+CMA-ES lambda0 = 64, 2 model rollouts per evaluation, 12 000 evaluations, no uncertainty
+handling, the first optimisation from small weights (+/- 0.5), the policy seeing the
+learned observation noise in model rollouts; 4 learned episodes (20 s of interaction);
+``--max-evals`` raises the budget towards the reference's run-to-convergence CMA-ES. The
+driver fits and rolls out the GP on the rows in use per episode (one compile per episode,
+counted in ``compile_s``), so the per-episode fit and optimisation seconds grow with the
+data.
 """
 
 from __future__ import annotations
@@ -123,9 +125,8 @@ def main():
     E = args.episodes or (1 if args.quick else 4)
     # full mode: the command's defaults (the solving settings); quick mode: a small CI-size
     # run (lambda0 16, one rollout, 600 evaluations)
-    # full mode: the CPU default budget on every device, so CPU and GPU rows compare (3x
-    # the budget, 18000 evaluations, solved 1 of 4 analytic replicates at 20 s: the
-    # optimiser's local optima, not the budget, are the limit there)
+    # full mode: the CPU default budget on every device, so CPU and GPU rows compare
+    # (12 000 evaluations of 2 rollouts: 7 of 10 MJX replicates solved at 20 s)
     evals = args.max_evals or (600 if args.quick else None)
     popsize = args.popsize or (16 if args.quick else None)
     rollouts = args.rollouts or (1 if args.quick else None)

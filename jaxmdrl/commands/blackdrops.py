@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", default="nn", choices=("nn", "rbf", "linear"))
     parser.add_argument("--rollouts", type=int, default=None,
                         help="model rollouts averaged per CMA-ES evaluation (default: the "
-                             "config's, 4)")
+                             "config's, 2)")
     parser.add_argument("--max-evals", type=int, default=None,
                         help="CMA-ES evaluations per optimisation (default: the config's)")
     parser.add_argument("--popsize", type=int, default=None,
@@ -129,7 +129,8 @@ def run(args) -> int:
     s = out["summary"]
     print(f"solved {s['solved_fraction'] * 100:.0f}% | interaction to solve (median) "
           f"{s['interaction_s_to_solve_median']} s | wall per episode "
-          f"{s.get('wall_s_per_episode_median', 0):.1f} s", flush=True)
+          f"{s.get('wall_s_per_episode_median', 0):.1f} s | compile {driver.compile_s:.1f} s "
+          f"(all episodes' sizes)", flush=True)
     if args.json:
         write_json_atomic(args.json, doc)
         print(f"wrote {args.json}")

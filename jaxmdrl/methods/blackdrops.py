@@ -89,22 +89,28 @@ class BlackDropsConfig:
     ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the one-step-error
     fit (``prior="mi"``).
 
-    The defaults (lambda0 64, R = 4, 6000 evaluations, no uncertainty handling, start in
-    +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the cart-pole on
-    a 2-core CPU budget (10 MJX replicates, 20 s of interaction: 2 solved, median return
-    13.4 of ~31, ~10 min; not yet the reference's median 16-20 s). The reference (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets
-    a lambda-16 UH-CMA-ES on single rollouts run to convergence (up to 900 (D + 3)^2
-    evaluations, ~10^5-10^6, hence its 8-12 cores); within 6000 evaluations UH's step-size
-    increase keeps the run from converging (exact model, 3 seeds: best-seen policies at
-    12.0 / 11.8 / 26.8 on the system with UH, 8.8 / 30.2 / 26.9 without), and averaging
-    R = 4 rollouts already tames the noise that UH is for.
+    The defaults (lambda0 64, R = 2 rollouts, 12 000 evaluations, no uncertainty handling,
+    start in +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the
+    cart-pole on a 2-core CPU budget: 10 MJX replicates, 20 s of interaction, 7 solved
+    (3 by 16 s), median 20 s to solve, median return 28.8 of ~31 at 20 s, 567 s wall /
+    598 CPU-s. The same 24 000 model rollouts as R = 4 x 6000 evaluations (2 solved,
+    median 13.4) but twice the generations: averaging fewer rollouts costs less than
+    CMA-ES loses by adapting half as often (exact model, 8 seeds, 6000 vs 12 000
+    evaluations: median 12.2 vs 26.6, 0 vs 4 above 28). The reference
+    (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets a lambda-16 UH-CMA-ES on single rollouts run to
+    convergence (up to 900 (D + 3)^2 evaluations, ~10^5-10^6, hence its 8-12 cores);
+    within this budget UH's step-size increase keeps the run from converging (exact model,
+    3 seeds: best-seen policies at 12.0 / 11.8 / 26.8 on the system with UH, 8.8 / 30.2 /
+    26.9 without), and its flat-history stop (``tolfun`` 1 instead of 1e-6) fires too late
+    for IPOP restarts to matter (exact model, 8 seeds: no restart within 6000 evaluations,
+    0.4 per run within 12 000, 1 vs 2 runs above 28).
     """
 
     task: EpisodicTask = static_field()
     policy: object = static_field(default=None)
     episodes: int = static_field(default=5)
     capacity: int = static_field(default=0)
-    rollouts: int = static_field(default=4)
+    rollouts: int = static_field(default=2)
     stochastic: bool = static_field(default=True)
     policy_obs_noise: bool = static_field(default=True)
     bound: float = static_field(default=5.0)
@@ -115,7 +121,7 @@ class BlackDropsConfig:
     elitism: bool = static_field(default=True)
     uncertainty: bool = static_field(default=False)
     uh_treatment: str = static_field(default="sigma")
-    max_evals: int = static_field(default=6000)
+    max_evals: int = static_field(default=12000)
     select_rollouts: int = static_field(default=32)
     tolfun: float = static_field(default=1e-6)
     prior: str = static_field(default="none")
