@@ -22,6 +22,7 @@ import optax
 
 from jaxmdrl.gp._data import GPData
 from jaxmdrl.gp._lbfgs import lbfgs_minimise
+from jaxmdrl.gp._linalg import full_precision
 from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
 from jaxmdrl.utils import dataclass, static_field
 
@@ -148,6 +149,7 @@ def _minimise(objective, p0, config: FitConfig):
     return lbfgs_minimise(objective, p0, config.max_steps, config.tol)
 
 
+@full_precision
 def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
         jitter: float | None = None, warm: GPParams | None = None) -> tuple[GPParams, FitInfo]:
     """Fit ``params`` to ``data`` by maximising the log marginal likelihood.

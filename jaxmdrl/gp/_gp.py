@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxmdrl.gp._data import GPData, data_add
 from jaxmdrl.gp._kernels import Kernel
-from jaxmdrl.gp._linalg import cholesky, tril_inverse
+from jaxmdrl.gp._linalg import cholesky, full_precision, tril_inverse
 from jaxmdrl.gp._means import DataMean, Mean
 from jaxmdrl.utils import dataclass, static_field
 
@@ -132,18 +132,21 @@ def _lml_value(L, Linv, r, n):
 
 
 @jax.custom_vjp
+@full_precision
 def _lml_gram(K, r, n):
     """Log marginal likelihood from a Gram matrix ``K [C, C]`` and residual ``r [C]``."""
     L, Linv = _factor(K)
     return _lml_value(L, Linv, r, n)[0]
 
 
+@full_precision
 def _lml_gram_fwd(K, r, n):
     L, Linv = _factor(K)
     val, alpha = _lml_value(L, Linv, r, n)
     return val, (Linv, alpha, n)
 
 
+@full_precision
 def _lml_gram_bwd(res, g):
     Linv, alpha, n = res
     Kinv = Linv.T @ Linv
@@ -165,6 +168,7 @@ def _lml_outputs(params: GPParams, X, R, mask, count, jitter):
     return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
 
 
+@full_precision
 def log_marginal_likelihood(params: GPParams, data: GPData, jitter: float | None = None):
     """``log p(Y[:, e] | X, params)`` for each output, ``[E]`` (R&W Alg. 2.1, line 8).
 
@@ -195,6 +199,7 @@ class GPPosterior:
     jitter: float = static_field()
 
 
+@full_precision
 def condition(params: GPParams, data: GPData, jitter: float | None = None) -> GPPosterior:
     """Condition the GP on ``data`` (a full refit of the factor, O(C^3) per output)."""
     jitter = _jitter(jitter, data.X.dtype)
@@ -221,6 +226,7 @@ def _refresh_alpha(post: GPPosterior, data: GPData, chol, chol_inv) -> GPPosteri
                        post.jitter)
 
 
+@full_precision
 def append(post: GPPosterior, x, y) -> GPPosterior:
     """Add one observation ``x [D]``, ``y [E]`` and update the factor in O(C^2) per output
     (one new row of the Cholesky factor: ``l = L \\ k(X, x)``, ``d = sqrt(k(x,x) + s2_n - l.l)``).
@@ -248,6 +254,7 @@ def append(post: GPPosterior, x, y) -> GPPosterior:
     return _refresh_alpha(post, data_add(data, x, y), chol, chol_inv)
 
 
+@full_precision
 def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     """Add ``X [B, D]``, ``Y [B, E]`` one row at a time with :func:`append` (``valid [B]``
     masks rows out). O(B C^2) per output."""
@@ -263,6 +270,7 @@ def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     return post
 
 
+@full_precision
 def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool = False):
     """Posterior of the latent function at ``Xs [M, D]``.
 
@@ -293,6 +301,7 @@ def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool =
     return mean, second.T
 
 
+@full_precision
 def predict_mean(post: GPPosterior, Xs):
     """Posterior mean only ``[M, E]`` (no triangular solve: O(M C) per output)."""
     Xs = jnp.asarray(Xs, post.data.X.dtype)
@@ -305,12 +314,14 @@ def predict_mean(post: GPPosterior, Xs):
     return post.params.mean(Xs, post.ymean) + mu.T
 
 
+@full_precision
 def predict_one(post: GPPosterior, x, include_noise: bool = False):
     """Posterior at one input ``x [D]`` -> ``(mean [E], var [E])``; handy under ``jax.grad``."""
     m, v = predict(post, jnp.asarray(x)[None], include_noise=include_noise)
     return m[0], v[0]
 
 
+@full_precision
 def posterior_log_marginal_likelihood(post: GPPosterior):
     """``[E]`` log marginal likelihood from the stored factor (no refactorisation)."""
     X, mask = _masked_inputs(post.data)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxmdrl.gp._linalg import full_precision
 from jaxmdrl.utils import dataclass
 
 _SQRT5 = 5.0 ** 0.5
@@ -41,6 +42,7 @@ class Kernel:
         return []
 
 
+@full_precision
 def _scaled_sqdist(log_lengthscale, X1, X2):
     """Squared distance ``sum_d ((x1_d - x2_d) / l_d)^2`` -> ``[N, M]`` (clamped at 0)."""
     inv = jnp.exp(-log_lengthscale)

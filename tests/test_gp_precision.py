@@ -1,0 +1,75 @@
+"""Every matrix product the GP traces runs at full float32 precision.
+
+On Ampere-and-later NVIDIA GPUs XLA's default precision runs float32 products in
+TensorFloat-32, which breaks the GP's squared distances and inverse Cholesky factor.
+The precision is a property of the traced program, so it is checked here, on any
+backend, in the lowered StableHLO of the public functions, of their gradients and of a
+caller's jit that asks for the lowest precision around them.
+"""
+
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmdrl import gp
+
+DOT = re.compile(r"stablehlo\.dot_general[^\n]*")
+
+
+def _dot_precisions(fn, *args):
+    text = jax.jit(fn).lower(*args).as_text()
+    dots = DOT.findall(text)
+    return dots, [d for d in dots if "precision = [HIGHEST, HIGHEST]" not in d]
+
+
+def _problem(n=12, d=3, e=2):
+    rng = np.random.default_rng(0)
+    X = jnp.asarray(rng.uniform(-1, 1, (n, d)), jnp.float32)
+    Y = jnp.asarray(np.stack([np.sin(3 * X[:, 0]), np.cos(2 * X[:, 1])], 1)[:, :e], jnp.float32)
+    kernel = gp.SquaredExpARD.create(d, lengthscale=0.5, variance=1.0)
+    params = gp.init_params(kernel, gp.DataMean(), num_outputs=e, noise=1e-3)
+    data = gp.data_add_batch(gp.data_init(capacity=16, dim=d, num_outputs=e), X, Y)
+    return params, data, X
+
+
+def test_gp_products_are_traced_at_full_precision():
+    params, data, X = _problem()
+    Xs = X[:5] + 0.01
+    cases = {
+        "log_marginal_likelihood": (lambda p, dt: gp.log_marginal_likelihood(p, dt), params, data),
+        "grad of the likelihood": (jax.grad(lambda p, dt: jnp.sum(gp.log_marginal_likelihood(p, dt))),
+                                   params, data),
+        "condition + predict": (lambda p, dt, xs: gp.predict(gp.condition(p, dt), xs), params, data, Xs),
+        "predict, full covariance": (lambda p, dt, xs: gp.predict(gp.condition(p, dt), xs, full_cov=True),
+                                     params, data, Xs),
+        "append + predict_mean": (lambda p, dt, xs: gp.predict_mean(
+            gp.append(gp.condition(p, dt), xs[0], jnp.zeros(2)), xs), params, data, Xs),
+        "gradient of the mean w.r.t. inputs": (jax.grad(lambda xs, p, dt: jnp.sum(
+            gp.predict(gp.condition(p, dt), xs)[0])), Xs, params, data),
+        "fit": (lambda k, p, dt: gp.fit(k, p, dt, gp.FitConfig(restarts=2, max_steps=3))[0],
+                jax.random.key(0), params, data),
+    }
+    for name, (fn, *args) in cases.items():
+        dots, low = _dot_precisions(fn, *args)
+        assert dots, f"{name}: no matrix product traced (the check would be vacuous)"
+        assert not low, f"{name}: {len(low)} of {len(dots)} products below full precision: {low[0]}"
+
+
+def test_full_precision_holds_inside_a_low_precision_caller():
+    """A caller's jit traced under jax.default_matmul_precision('bfloat16'): its own
+    product stays low, the GP's are full."""
+    params, data, X = _problem()
+
+    def caller(p, dt, xs):
+        w = xs @ jnp.ones((xs.shape[1], 1), xs.dtype)            # the caller's product
+        mean, _ = gp.predict(gp.condition(p, dt), xs)
+        return mean + w
+
+    with jax.default_matmul_precision("bfloat16"):
+        dots, low = _dot_precisions(caller, params, data, X[:4])
+    assert len(low) == 1 and "precision = [DEFAULT, DEFAULT]" in low[0], low
+    assert len(dots) >= 4, dots      # the GP's own products (distances, factor, solves) are full
