@@ -91,12 +91,14 @@ class BlackDropsConfig:
 
     The defaults (lambda0 64, R = 2 rollouts, 12 000 evaluations, no uncertainty handling,
     start in +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the
-    cart-pole on a 2-core CPU budget: 10 MJX replicates, 20 s of interaction, 7 solved
-    (3 by 16 s), median 20 s to solve, median return 28.8 of ~31 at 20 s, 567 s wall /
-    598 CPU-s. The same 24 000 model rollouts as R = 4 x 6000 evaluations (2 solved,
-    median 13.4) but twice the generations: averaging fewer rollouts costs less than
-    CMA-ES loses by adapting half as often (exact model, 8 seeds, 6000 vs 12 000
-    evaluations: median 12.2 vs 26.6, 0 vs 4 above 28). The reference
+    cart-pole on a 2-core CPU budget (MJX, 20 s of interaction, 2 seeds x 10 replicates):
+    8 of 20 solved (4 by 16 s), median return 15.8 of ~31 at 20 s, upper quartile 30.7;
+    seed 0 alone 7 of 10, median 20 s to solve; seed 1 1 of 10; 460-570 s wall /
+    510-600 CPU-s per 10 replicates. R = 4 x 6000 evaluations (the same 24 000 model
+    rollouts, half the generations): 2 of 20, median 14.1, upper quartile 23.0. Averaging
+    fewer rollouts costs less than CMA-ES loses by adapting half as often (exact model,
+    8 seeds: median 12.2 vs 26.6, 0 vs 4 above 28); lambda0 32 at R = 4 x 6000 did better
+    on the exact model (3 of 8) but not in the loop (1 of 10, median 12.0). The reference
     (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets a lambda-16 UH-CMA-ES on single rollouts run to
     convergence (up to 900 (D + 3)^2 evaluations, ~10^5-10^6, hence its 8-12 cores);
     within this budget UH's step-size increase keeps the run from converging (exact model,
