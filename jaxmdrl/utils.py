@@ -8,12 +8,14 @@ Every state and config object in the package is a ``flax.struct.dataclass``
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import platform
 import tempfile
 from typing import Any
 
+import jax
 import numpy as np
 from flax import struct
 
@@ -151,3 +153,24 @@ def hlo_linalg_lowering():
         yield
     finally:
         table.update(saved)
+
+
+def full_precision(fn):
+    """Trace ``fn`` with every matrix product at full float32 precision.
+
+    XLA's default precision lets NVIDIA GPUs from Ampere on run float32 products in
+    TensorFloat-32 (10-bit mantissa). Numerical building blocks lose digits there that
+    TF32 cannot spare: a GP's squared distances ``|a|^2 + |b|^2 - 2 a.b`` cancel and its
+    inverse Cholesky factor carries the Gram matrix's condition number; CMA-ES's
+    covariance updates accumulate the error over generations. The precision is
+    fixed on each product when it is traced, so this holds inside a caller's ``jit``
+    whatever ``jax.default_matmul_precision`` says; on a CPU it changes nothing.
+    Differentiation rules (custom JVP/VJP), which JAX traces outside the primal's call,
+    carry the decorator themselves.
+    """
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped

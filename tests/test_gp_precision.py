@@ -1,4 +1,4 @@
-"""Every matrix product the GP traces runs at full float32 precision.
+"""Every matrix product the GP and CMA-ES trace runs at full float32 precision.
 
 On Ampere-and-later NVIDIA GPUs XLA's default precision runs float32 products in
 TensorFloat-32, which breaks the GP's squared distances and inverse Cholesky factor.
@@ -73,3 +73,17 @@ def test_full_precision_holds_inside_a_low_precision_caller():
         dots, low = _dot_precisions(caller, params, data, X[:4])
     assert len(low) == 1 and "precision = [DEFAULT, DEFAULT]" in low[0], low
     assert len(dots) >= 4, dots      # the GP's own products (distances, factor, solves) are full
+
+
+def test_cmaes_products_are_traced_at_full_precision():
+    from jaxmdrl import cmaes
+
+    cfg = cmaes.CMAESConfig(dim=5, popsize=8)
+    state = cmaes.init(jnp.zeros(5), 0.5, cfg)
+
+    def generation(key, s):
+        x, s = cmaes.ask(key, s, cfg)
+        return cmaes.tell(s, jnp.sum(x * x, axis=-1), cfg)
+
+    dots, low = _dot_precisions(generation, jax.random.key(0), state)
+    assert dots and not low, low[:1]

@@ -26,7 +26,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxmdrl.utils import check, dataclass, static_field
+from jaxmdrl.utils import check, dataclass, full_precision, static_field
 
 # --- stop reasons (bitmask in ``CMAESState.stop``) -------------------------------------
 STOP_TOLFUN = 1          # f range of this and the last 10 + 30 D / lam generations < tolfun
@@ -301,6 +301,7 @@ def to_bounds(x, lower, upper):
 
 # --- init / ask / tell -----------------------------------------------------------------
 
+@full_precision
 def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None,
          capacity: int | None = None) -> CMAESState:
     """Initial state: mean x0 [D], step size sigma0 [], C = I, zero paths.
@@ -343,6 +344,7 @@ def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None,
         evals_small=zero_i, large_popsize=lam)
 
 
+@full_precision
 def ask(key, state: CMAESState, config: CMAESConfig):
     """Sample a population: returns (X [P, D] phenotypes to evaluate, new state).
 
@@ -422,6 +424,7 @@ def rank_change(fitness, fitness_reeval, active, reev_mask, theta):
     return jnp.sum(jnp.where(reev_mask, s_i, 0.0)) / n_re
 
 
+@full_precision
 def tell(state: CMAESState, fitness, config: CMAESConfig, fitness_reeval=None) -> CMAESState:
     """Update the distribution from ``fitness`` [P] of the last ``ask`` (minimisation).
 

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmdrl.cmaes._core import CMAESConfig, CMAESState, _strategy_params, ask, init, tell, to_bounds
-from jaxmdrl.utils import check, dataclass
+from jaxmdrl.utils import check, dataclass, full_precision
 
 
 @dataclass
@@ -35,6 +35,7 @@ class CMAESResult:
     state: CMAESState
 
 
+@full_precision
 def restart(key, state: CMAESState, config: CMAESConfig, mean=None) -> CMAESState:
     """Restart the distribution (IPOP / BIPOP rule), keeping best-ever and counters.
 

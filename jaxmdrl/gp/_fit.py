@@ -22,7 +22,7 @@ import optax
 
 from jaxmdrl.gp._data import GPData
 from jaxmdrl.gp._lbfgs import lbfgs_minimise
-from jaxmdrl.gp._linalg import full_precision
+from jaxmdrl.utils import full_precision
 from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
 from jaxmdrl.utils import dataclass, static_field
 

@@ -29,7 +29,8 @@ import jax.numpy as jnp
 
 from jaxmdrl.gp._data import GPData, data_add
 from jaxmdrl.gp._kernels import Kernel
-from jaxmdrl.gp._linalg import cholesky, full_precision, tril_inverse
+from jaxmdrl.gp._linalg import cholesky, tril_inverse
+from jaxmdrl.utils import full_precision
 from jaxmdrl.gp._means import DataMean, Mean
 from jaxmdrl.utils import dataclass, static_field
 

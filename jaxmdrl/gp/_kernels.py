@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxmdrl.gp._linalg import full_precision
+from jaxmdrl.utils import full_precision
 from jaxmdrl.utils import dataclass
 
 _SQRT5 = 5.0 ** 0.5

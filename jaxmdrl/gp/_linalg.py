@@ -9,32 +9,11 @@ Stability of Numerical Algorithms*, 2nd ed., sec. 14.2), as batched matrix produ
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
-
-def full_precision(fn):
-    """Trace ``fn`` with every matrix product at full float32 precision.
-
-    XLA's default precision lets NVIDIA GPUs from Ampere on run float32 products in
-    TensorFloat-32 (10-bit mantissa). A GP is mostly such products, and several of them
-    lose digits that TF32 cannot spare: the kernel's squared distances
-    ``|a|^2 + |b|^2 - 2 a.b`` cancel, and the inverse Cholesky factor (see
-    :func:`tril_inverse`) carries the Gram matrix's condition number. The precision is
-    fixed on each product when it is traced, so this holds inside a caller's ``jit``
-    whatever ``jax.default_matmul_precision`` says; on a CPU it changes nothing.
-    Differentiation rules (custom JVP/VJP), which JAX traces outside the primal's call,
-    carry the decorator themselves.
-    """
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        with jax.default_matmul_precision("highest"):
-            return fn(*args, **kwargs)
-
-    return wrapped
+from jaxmdrl.utils import full_precision
 
 
 @custom_vmap
