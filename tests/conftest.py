@@ -7,15 +7,23 @@
   test (or by an earlier run) be reused instead of shrinking what the tests check.
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
+- One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook
+  kernels): on a 2-core machine that XLA already keeps busy, OpenBLAS's threads spin-wait
+  on each other's small products (measured: a scikit-learn GP fit 2.7 s -> 0.08 s).
 """
 
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAXMDRL_SMALL", "1")
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402  (scikit-learn's dependency)
+
+threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this file
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
 os.makedirs(_CACHE, exist_ok=True)
