@@ -164,13 +164,20 @@ def full_precision(fn):
     inverse Cholesky factor carries the Gram matrix's condition number; CMA-ES's
     covariance updates accumulate the error over generations. The precision is
     fixed on each product when it is traced, so this holds inside a caller's ``jit``
-    whatever ``jax.default_matmul_precision`` says; on a CPU it changes nothing.
-    Differentiation rules (custom JVP/VJP), which JAX traces outside the primal's call,
-    carry the decorator themselves.
+    whatever ``jax.default_matmul_precision`` says. Differentiation rules (custom
+    JVP/VJP), which JAX traces outside the primal's call, carry the decorator themselves.
+    XLA:CPU computes float32 products in full precision anyway, so when the default
+    backend is the CPU the decorator leaves the traced program as it was (set
+    ``FULL_PRECISION_ON_CPU = True`` to mark the products there too, as the tests do).
     """
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
+        if not FULL_PRECISION_ON_CPU and jax.default_backend() == "cpu":
+            return fn(*args, **kwargs)
         with jax.default_matmul_precision("highest"):
             return fn(*args, **kwargs)
 
     return wrapped
+
+
+FULL_PRECISION_ON_CPU = False

@@ -3,8 +3,9 @@
 On Ampere-and-later NVIDIA GPUs XLA's default precision runs float32 products in
 TensorFloat-32, which breaks the GP's squared distances and inverse Cholesky factor.
 The precision is a property of the traced program, so it is checked here, on any
-backend, in the lowered StableHLO of the public functions, of their gradients and of a
-caller's jit that asks for the lowest precision around them.
+backend (with the decorator switched on as for a GPU), in the lowered StableHLO of the
+public functions, of their gradients and of a caller's jit that asks for the lowest
+precision around them; on a CPU the programs are left as they were.
 """
 
 from __future__ import annotations
@@ -15,9 +16,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmdrl import gp
+import pytest
+
+from jaxmdrl import gp, utils
 
 DOT = re.compile(r"stablehlo\.dot_general[^\n]*")
+
+
+@pytest.fixture(autouse=True)
+def traced_as_for_a_gpu(monkeypatch):
+    """On a CPU the decorator leaves programs unchanged (XLA:CPU ignores the setting);
+    here it marks them as it does for a GPU."""
+    monkeypatch.setattr(utils, "FULL_PRECISION_ON_CPU", True)
 
 
 def _dot_precisions(fn, *args):
@@ -87,3 +97,12 @@ def test_cmaes_products_are_traced_at_full_precision():
 
     dots, low = _dot_precisions(generation, jax.random.key(0), state)
     assert dots and not low, low[:1]
+
+
+def test_cpu_programs_are_left_as_they_were(monkeypatch):
+    """Off (the default): on a CPU the products keep XLA's default, elsewhere they are full."""
+    monkeypatch.setattr(utils, "FULL_PRECISION_ON_CPU", False)
+    params, data, X = _problem()
+    dots, low = _dot_precisions(lambda p, dt, xs: gp.predict(gp.condition(p, dt), xs), params, data, X[:3])
+    expected_low = len(dots) if jax.default_backend() == "cpu" else 0
+    assert dots and len(low) == expected_low
