@@ -72,7 +72,7 @@ def test_model_fitted_and_rolled_out_on_the_valid_rows_only_is_the_same_model():
     state, _ = bd.init(jax.random.key(31), cfg)
     state, _ = bd.run_on_system(jax.random.key(32), cfg, state, random=True)  # 30 rows
     data = state.data
-    rows = bd._first_rows(data, 30)
+    rows = gp.data_head(data, 30)
     ref_data = gp.data_from_arrays(data.X[:30], data.Y[:30])
     p0 = state.gp_params
     lml = [gp.log_marginal_likelihood(p0, d) for d in (data, rows, ref_data)]

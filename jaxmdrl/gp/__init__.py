@@ -23,7 +23,8 @@ Means: :class:`ZeroMean`, :class:`ConstantMean` (fitted), :class:`DataMean`,
 jointly with the kernels of all outputs).
 """
 
-from jaxmdrl.gp._data import GPData, data_add, data_add_batch, data_from_arrays, data_init
+from jaxmdrl.gp._data import (GPData, data_add, data_add_batch, data_from_arrays, data_head,
+                              data_init)
 from jaxmdrl.gp._fit import FitConfig, FitInfo, fit, pilco_penalty
 from jaxmdrl.gp._gp import (
     GPParams,
@@ -35,6 +36,7 @@ from jaxmdrl.gp._gp import (
     default_jitter,
     init_params,
     log_marginal_likelihood,
+    posterior_head,
     posterior_log_marginal_likelihood,
     predict,
     predict_mean,
@@ -58,10 +60,10 @@ from jaxmdrl.gp._means import (
 )
 
 __all__ = [
-    "GPData", "data_init", "data_add", "data_add_batch", "data_from_arrays",
+    "GPData", "data_init", "data_add", "data_add_batch", "data_from_arrays", "data_head",
     "GPParams", "GPPosterior", "init_params", "default_jitter", "data_mean",
     "condition", "append", "append_batch", "predict", "predict_mean", "predict_one",
-    "log_marginal_likelihood", "posterior_log_marginal_likelihood",
+    "log_marginal_likelihood", "posterior_log_marginal_likelihood", "posterior_head",
     "FitConfig", "FitInfo", "fit", "pilco_penalty",
     "Kernel", "SquaredExpARD", "Matern52ARD", "ConstantKernel", "Sum", "Product",
     "Mean", "ZeroMean", "ConstantMean", "DataMean", "FunctionMean", "ParametricMean",

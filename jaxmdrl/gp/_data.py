@@ -75,3 +75,12 @@ def data_add_batch(data: GPData, X, Y, valid=None) -> GPData:
     newY = data.Y.at[idx].set(Y, mode="drop")
     count = jnp.minimum(data.count + jnp.sum(valid), C).astype(jnp.int32)
     return GPData(newX, newY, count)
+
+
+def data_head(data: GPData, rows: int) -> GPData:
+    """The first ``rows`` rows of ``data`` as a data set of capacity ``rows`` (static;
+    ``rows >= capacity``: unchanged). Rows past the count are padding, so with
+    ``rows >= count`` it is the same data set in smaller arrays (cheaper fits)."""
+    if rows >= data.capacity:
+        return data
+    return GPData(data.X[:rows], data.Y[:rows], jnp.minimum(data.count, rows).astype(data.count.dtype))

@@ -27,7 +27,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxmdrl.gp._data import GPData, data_add
+from jaxmdrl.gp._data import GPData, data_add, data_head
 from jaxmdrl.gp._kernels import Kernel
 from jaxmdrl.gp._linalg import cholesky, tril_inverse
 from jaxmdrl.utils import full_precision
@@ -331,3 +331,15 @@ def posterior_log_marginal_likelihood(post: GPPosterior):
     quad = jnp.sum(R.T * post.alpha, axis=1)
     logdet = jnp.sum(jnp.log(jnp.diagonal(post.chol, axis1=1, axis2=2)), axis=1)
     return -0.5 * quad - logdet - 0.5 * n * math.log(2.0 * math.pi)
+
+
+def posterior_head(post: GPPosterior, rows: int) -> GPPosterior:
+    """The posterior on the first ``rows`` data rows only (static; ``rows`` >= the data
+    count, ``>= capacity``: unchanged). The Cholesky factor is the identity on padding,
+    so the leading blocks of the factor, its inverse and ``alpha`` are the posterior of
+    the valid rows: predictions are unchanged (to rounding) while a query costs
+    O(rows^2) instead of O(C^2)."""
+    if rows >= post.data.capacity:
+        return post
+    return post.replace(data=data_head(post.data, rows), chol=post.chol[:, :rows, :rows],
+                        chol_inv=post.chol_inv[:, :rows, :rows], alpha=post.alpha[:, :rows])

@@ -244,14 +244,6 @@ def episode_data(task: EpisodicTask, ep: Episode):
     return Z, ep.obs[1:] - ep.obs[:-1]
 
 
-def _first_rows(data: gp.GPData, rows: int | None) -> gp.GPData:
-    """``data`` cut to its first ``rows`` rows (static; None or >= capacity: unchanged)."""
-    if rows is None or rows >= data.capacity:
-        return data
-    return gp.GPData(data.X[:rows], data.Y[:rows],
-                     jnp.minimum(data.count, rows).astype(data.count.dtype))
-
-
 def fit_model(key, config: BlackDropsConfig, state: BlackDropsState, rows: int | None = None):
     """Model learning: fit the prior/GP on ``state.data``.
 
@@ -263,10 +255,10 @@ def fit_model(key, config: BlackDropsConfig, state: BlackDropsState, rows: int |
     posterior is conditioned on the whole capacity.
     """
     if config.prior == "mi":
-        log_phi, err = fit_model_identification(_first_rows(state.data, rows), config,
+        log_phi, err = fit_model_identification(_head(state.data, rows), config,
                                                 state.log_phi)
         return state.replace(log_phi=log_phi), log_phi, -err
-    params, info = gp.fit(key, state.gp_params, _first_rows(state.data, rows),
+    params, info = gp.fit(key, state.gp_params, _head(state.data, rows),
                           _fit_config(config))
     post = gp.condition(params, state.data)
     log_phi = params.mean.phi if config.prior in ("fixed", "gpmi") else state.log_phi
@@ -299,17 +291,18 @@ def fit_model_identification(data: gp.GPData, config: BlackDropsConfig, log_phi0
     return lp, loss(lp)
 
 
+def _head(data: gp.GPData, rows: int | None) -> gp.GPData:
+    return data if rows is None else gp.data_head(data, rows)
+
+
 def truncate_model(config: BlackDropsConfig, model, rows: int):
-    """The same model on the first ``rows`` data rows only (static; ``rows`` >= the data
-    count). Padding rows are masked and the Cholesky factor is the identity on them, so
-    the leading blocks of the factor, its inverse and ``alpha`` are the posterior of the
-    valid rows: predictions are unchanged (to rounding) while a rollout step costs
-    O(rows^2) instead of O(C^2) per query (the variance's ``L^-1 k``). ``prior="mi"``
-    models have no data and are returned as they are."""
-    if config.prior == "mi" or rows >= model.data.capacity:
+    """The same model on the first ``rows`` data rows only (:func:`jaxmdrl.gp.posterior_head`;
+    static, ``rows`` >= the data count): predictions unchanged, a rollout step O(rows^2)
+    instead of O(C^2) per query. ``prior="mi"`` models have no data and are returned as
+    they are."""
+    if config.prior == "mi":
         return model
-    return model.replace(data=_first_rows(model.data, rows), chol=model.chol[:, :rows, :rows],
-                         chol_inv=model.chol_inv[:, :rows, :rows], alpha=model.alpha[:, :rows])
+    return gp.posterior_head(model, rows)
 
 
 def model_predict(config: BlackDropsConfig, model, Zq):
