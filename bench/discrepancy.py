@@ -208,12 +208,11 @@ def judge(rep, effects) -> tuple[bool, str]:
         return ok, f"{rep['verdict']}, gp closes {rep.get('gp', {}).get('fraction_closed', 0):.0%}"
     found = {(e["name"], e["target"]): e["value"] for e in rep["effects"]}
     ok = rep["verdict"] == "explained" and len(found) == len(effects)
-    partner = exact_confounds(rep)
+    named = _named(found, rep)
     notes = []
     for name, target, value in effects:
-        v = found.get((name, target))
-        if v is None and (name, target) in partner:
-            v = partner[(name, target)]
+        v = named.get((name, target))
+        if (name, target) not in found and v is not None:
             notes.append(f"{name}:{target} named as the exact confound of the chosen effect")
         if v is None:
             ok = False

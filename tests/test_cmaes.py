@@ -7,7 +7,6 @@ from __future__ import annotations
 import functools
 import math
 import multiprocessing as mp
-import os
 from concurrent.futures import ProcessPoolExecutor
 
 import jax
@@ -34,28 +33,15 @@ def _pycma_median(name, D):
     return float(np.median(evals)), evals
 
 
-# One BLAS thread per worker: pycma's many small matrix products, split over OpenBLAS
-# threads in two processes on a 2-core machine, spin-wait for each other (measured: 381 s
-# for the runs below instead of 30 s single-threaded; the evaluation counts are the same).
-_ONE_THREAD = {v: "1" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-
-
 def _start_pycma():
+    """The pycma reference runs in two spawned workers; they inherit the suite's one BLAS
+    thread (tests/conftest.py: several OpenBLAS threads per worker spin-waited on 2 cores,
+    381 s for these runs instead of 30 s, with the same evaluation counts)."""
     global _pool
     if _pool is None:
-        saved = {v: os.environ.get(v) for v in _ONE_THREAD}
-        os.environ.update(_ONE_THREAD)  # read by the workers' OpenBLAS when they start
-        try:
-            _pool = ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"))
-            for case in PYCMA_CASES:  # in the order the tests below consume them
-                _futures[case] = [_pool.submit(pycma_evals, case[0], case[1], s)
-                                  for s in range(SEEDS)]
-        finally:  # the workers have started (spawned on submit): restore ours
-            for v, val in saved.items():
-                if val is None:
-                    os.environ.pop(v, None)
-                else:
-                    os.environ[v] = val
+        _pool = ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"))
+        for case in PYCMA_CASES:  # in the order the tests below consume them
+            _futures[case] = [_pool.submit(pycma_evals, case[0], case[1], s) for s in range(SEEDS)]
 
 
 @pytest.fixture(scope="module", autouse=True)

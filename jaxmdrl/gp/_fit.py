@@ -22,9 +22,8 @@ import optax
 
 from jaxmdrl.gp._data import GPData
 from jaxmdrl.gp._lbfgs import lbfgs_minimise
-from jaxmdrl.utils import full_precision
 from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 _LOG_LO = math.log(1e-5)
 _LOG_HI = math.log(1e5)

@@ -30,9 +30,8 @@ import jax.numpy as jnp
 from jaxmdrl.gp._data import GPData, data_add, data_head
 from jaxmdrl.gp._kernels import Kernel
 from jaxmdrl.gp._linalg import cholesky, tril_inverse
-from jaxmdrl.utils import full_precision
 from jaxmdrl.gp._means import DataMean, Mean
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 
 @dataclass
@@ -255,7 +254,6 @@ def append(post: GPPosterior, x, y) -> GPPosterior:
     return _refresh_alpha(post, data_add(data, x, y), chol, chol_inv)
 
 
-@full_precision
 def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     """Add ``X [B, D]``, ``Y [B, E]`` one row at a time with :func:`append` (``valid [B]``
     masks rows out). O(B C^2) per output."""
@@ -315,7 +313,6 @@ def predict_mean(post: GPPosterior, Xs):
     return post.params.mean(Xs, post.ymean) + mu.T
 
 
-@full_precision
 def predict_one(post: GPPosterior, x, include_noise: bool = False):
     """Posterior at one input ``x [D]`` -> ``(mean [E], var [E])``; handy under ``jax.grad``."""
     m, v = predict(post, jnp.asarray(x)[None], include_noise=include_noise)

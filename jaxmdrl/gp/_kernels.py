@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxmdrl.utils import full_precision
-from jaxmdrl.utils import dataclass
+from jaxmdrl.utils import dataclass, full_precision
 
 _SQRT5 = 5.0 ** 0.5
 

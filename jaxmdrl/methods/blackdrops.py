@@ -244,6 +244,10 @@ def episode_data(task: EpisodicTask, ep: Episode):
     return Z, ep.obs[1:] - ep.obs[:-1]
 
 
+def _head(data: gp.GPData, rows: int | None) -> gp.GPData:
+    return data if rows is None else gp.data_head(data, rows)
+
+
 def fit_model(key, config: BlackDropsConfig, state: BlackDropsState, rows: int | None = None):
     """Model learning: fit the prior/GP on ``state.data``.
 
@@ -289,10 +293,6 @@ def fit_model_identification(data: gp.GPData, config: BlackDropsConfig, log_phi0
 
     (lp, _), _ = jax.lax.scan(step, (log_phi0, opt.init(log_phi0)), None, length=config.mi_steps)
     return lp, loss(lp)
-
-
-def _head(data: gp.GPData, rows: int | None) -> gp.GPData:
-    return data if rows is None else gp.data_head(data, rows)
 
 
 def truncate_model(config: BlackDropsConfig, model, rows: int):
