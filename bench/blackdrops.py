@@ -117,6 +117,7 @@ def main():
     p.add_argument("--rollouts", type=int, default=None)
     p.add_argument("--ppo-steps", type=int, default=None, help="PPO budget in env steps")
     p.add_argument("--no-ppo", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="key of the replicates")
     p.add_argument("--ppo-only", type=float, default=None, metavar="TARGET",
                    help="skip Black-DROPS; run PPO to this episode reward only")
     args = p.parse_args()
@@ -135,9 +136,10 @@ def main():
 
     if args.ppo_only is None:
         cfg, s, driver, total, cpu, records = run_blackdrops(
-            R, E, evals, popsize=popsize, rollouts=rollouts)
+            R, E, evals, seed=args.seed, popsize=popsize, rollouts=rollouts)
         case = f"cartpole-R{R}-E{E}"
-        common = dict(compile_s=driver.compile_s, replicates=R, max_evals=cfg.max_evals,
+        common = dict(compile_s=driver.compile_s, replicates=R, seed=args.seed,
+                      max_evals=cfg.max_evals,
                       popsize=cfg.popsize, rollouts=cfg.rollouts)
         fit_med = float(np.median(s["model_fit_s_per_episode"]))
         opt_med = float(np.median(s["policy_opt_s_per_episode"]))
