@@ -4,6 +4,8 @@
 # Each stage runs `python bench/STAGE.py --json $OUT/STAGE.json ARGS` under `timeout`
 # (stage `cli-NAME`: `python -m jaxmdrl ARGS`, where ARGS may use $OUT),
 # its output goes to $OUT/log.txt, and a failure does not stop the stages after it.
+# At its limit a stage gets SIGTERM and 60 s more to finish its chunk and write its
+# checkpoint and JSON (5 s was shorter than one 16384 x 8 MAP-Elites chunk) before SIGKILL.
 # Wheels for the packages the GPU image lacks travel in .whl/ (see the device README).
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -22,9 +24,9 @@ for spec in "$@"; do
   t0=$(date +%s)
   # shellcheck disable=SC2086
   if [[ $stage == cli-* ]]; then
-    timeout -k 5 "$limit" python3 -m jaxmdrl $(eval echo ${args:-}) >>"$LOG" 2>&1
+    timeout -k 60 "$limit" python3 -m jaxmdrl $(eval echo ${args:-}) >>"$LOG" 2>&1
   else
-    timeout -k 5 "$limit" python3 "bench/$stage.py" --json "$OUT/$stage.json" ${args:-} >>"$LOG" 2>&1
+    timeout -k 60 "$limit" python3 "bench/$stage.py" --json "$OUT/$stage.json" ${args:-} >>"$LOG" 2>&1
   fi
   echo "=== $stage rc=$? in $(( $(date +%s) - t0 ))s" | tee -a "$LOG"
 done
