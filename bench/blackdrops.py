@@ -12,7 +12,7 @@ carries no peer value.
     python bench/blackdrops.py --ppo-only 9.6 --json p.json  # only PPO, to a given reward
 
 Full mode uses the command's defaults (see ``jaxmdrl.methods.blackdrops.BlackDropsConfig``):
-CMA-ES lambda0 = 64, 2 model rollouts per evaluation, 12 000 evaluations, no uncertainty
+CMA-ES lambda0 = 64, 2 model rollouts per evaluation, 36 000 evaluations, no uncertainty
 handling, the first optimisation from small weights (+/- 0.5), the policy seeing the
 learned observation noise in model rollouts; 4 learned episodes (20 s of interaction);
 ``--max-evals`` raises the budget towards the reference's run-to-convergence CMA-ES. The
@@ -127,7 +127,7 @@ def main():
     # full mode: the command's defaults (the solving settings); quick mode: a small CI-size
     # run (lambda0 16, one rollout, 600 evaluations)
     # full mode: the CPU default budget on every device, so CPU and GPU rows compare
-    # (12 000 evaluations of 2 rollouts: 7 of 10 MJX replicates solved at 20 s)
+    # (36 000 evaluations of 2 rollouts: 15 of 30 MJX replicates solved by 20 s, seeds 0-2)
     evals = args.max_evals or (600 if args.quick else None)
     popsize = args.popsize or (16 if args.quick else None)
     rollouts = args.rollouts or (1 if args.quick else None)

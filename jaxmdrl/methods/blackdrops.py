@@ -89,12 +89,17 @@ class BlackDropsConfig:
     ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the one-step-error
     fit (``prior="mi"``).
 
-    The defaults (lambda0 64, R = 2 rollouts, 12 000 evaluations, no uncertainty handling,
+    The defaults (lambda0 64, R = 2 rollouts, 36 000 evaluations, no uncertainty handling,
     start in +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the
-    cart-pole on a 2-core CPU budget (MJX, 20 s of interaction, 2 seeds x 10 replicates):
-    8 of 20 solved (4 by 16 s), median return 15.8 of ~31 at 20 s, upper quartile 30.7;
-    seed 0 alone 7 of 10, median 20 s to solve; seed 1 1 of 10; 460-570 s wall /
-    510-600 CPU-s per 10 replicates. R = 4 x 6000 evaluations (the same 24 000 model
+    cart-pole within the 10-minute 2-core CPU budget (MJX, 20 s of interaction, seeds 0 / 1
+    / 2 x 10 replicates): 8 / 3 / 4 of 10 solved by 20 s (6 / 2 / 2 by 16 s), 15 of 30 in
+    all, 371-443 s wall / 633-765 CPU-s per 10 replicates on an idle 2-core CPU. 12 000
+    evaluations (the default until session 5): 7 / 1 / 1 of 10 (9 of 30; 226 s per 10 on the
+    idle CPU), and 14 of 32 on an H100 (seed 0). The optimiser is the limit, not the model:
+    on the exact model (``prior="mi"``, 16 seeds) 12 000 evaluations reach the fast swing-up
+    (model return >= 28 of ~32) in 5 runs and 48 000 in 8; lambda 16 / 128 / 256, 2-4
+    parallel restarts, sigma0 0.5 / 2 and a +/- 2 first draw do no better (discrete
+    swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same 24 000 model
     rollouts, half the generations): 2 of 20, median 14.1, upper quartile 23.0. Averaging
     fewer rollouts costs less than CMA-ES loses by adapting half as often (exact model,
     8 seeds: median 12.2 vs 26.6, 0 vs 4 above 28); lambda0 32 at R = 4 x 6000 did better
@@ -123,7 +128,7 @@ class BlackDropsConfig:
     elitism: bool = static_field(default=True)
     uncertainty: bool = static_field(default=False)
     uh_treatment: str = static_field(default="sigma")
-    max_evals: int = static_field(default=12000)
+    max_evals: int = static_field(default=36000)
     select_rollouts: int = static_field(default=32)
     tolfun: float = static_field(default=1e-6)
     prior: str = static_field(default="none")
