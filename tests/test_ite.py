@@ -217,3 +217,17 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
     # elites sit in the cell of their own duty factors
     np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
                                   np.flatnonzero(filled))
+
+
+def test_command_says_which_acceptance_condition_a_damage_misses():
+    from jaxmdrl.commands.ite import _why_not
+
+    base = {"ratio_to_oracle_median": 0.95, "trials_median": 4.0, "beats_baseline": True,
+            "baseline_speed": 0.05, "oracle_speed": 0.13}
+    assert _why_not({**base, "ratio_to_oracle_median": 0.788}) == " (ratio 0.79)"
+    assert _why_not({**base, "trials_median": 17.5}) == " (17.5 trials)"
+    # the intact robot's best gait is also the damaged robot's best: "faster" is impossible
+    assert _why_not({**base, "beats_baseline": False, "baseline_speed": 0.13}) == \
+        " (= baseline, which is the oracle)"
+    assert _why_not({**base, "ratio_to_oracle_median": None, "beats_baseline": False}) == \
+        " (no valid trial; not above baseline)"
