@@ -124,10 +124,9 @@ def main():
     gpu = jax.devices()[0].platform == "gpu"
     R = args.replicates or (2 if args.quick else (32 if gpu else 10))
     E = args.episodes or (1 if args.quick else 4)
-    # full mode: the command's defaults (the solving settings); quick mode: a small CI-size
-    # run (lambda0 16, one rollout, 600 evaluations)
-    # full mode: the CPU default budget on every device, so CPU and GPU rows compare
-    # (36 000 evaluations of 2 rollouts: 20 of 40 MJX replicates solved by 20 s, seeds 0-3)
+    # full mode: the command's defaults on every device, so CPU and GPU rows compare (36 000
+    # evaluations of 2 rollouts: 20 of 40 MJX replicates solved by 20 s, seeds 0-3); quick
+    # mode: a small CI-size run (lambda0 16, one rollout, 600 evaluations)
     evals = args.max_evals or (600 if args.quick else None)
     popsize = args.popsize or (16 if args.quick else None)
     rollouts = args.rollouts or (1 if args.quick else None)

@@ -16,6 +16,7 @@ if [ -d .whl ]; then
 fi
 export PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2 JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 LOG="$OUT/log.txt"
+GRACE=60  # seconds between SIGTERM and SIGKILL at a stage's limit
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc;
   python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$LOG"
 for spec in "$@"; do
@@ -24,9 +25,9 @@ for spec in "$@"; do
   t0=$(date +%s)
   # shellcheck disable=SC2086
   if [[ $stage == cli-* ]]; then
-    timeout -k 60 "$limit" python3 -m jaxmdrl $(eval echo ${args:-}) >>"$LOG" 2>&1
+    timeout -k "$GRACE" "$limit" python3 -m jaxmdrl $(eval echo ${args:-}) >>"$LOG" 2>&1
   else
-    timeout -k 60 "$limit" python3 "bench/$stage.py" --json "$OUT/$stage.json" ${args:-} >>"$LOG" 2>&1
+    timeout -k "$GRACE" "$limit" python3 "bench/$stage.py" --json "$OUT/$stage.json" ${args:-} >>"$LOG" 2>&1
   fi
   echo "=== $stage rc=$? in $(( $(date +%s) - t0 ))s" | tee -a "$LOG"
 done

@@ -220,14 +220,15 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
 
 
 def test_command_says_which_acceptance_condition_a_damage_misses():
-    from jaxmdrl.commands.ite import _why_not
+    from jaxmdrl.commands.ite import acceptance_misses
 
     base = {"ratio_to_oracle_median": 0.95, "trials_median": 4.0, "beats_baseline": True,
             "baseline_speed": 0.05, "oracle_speed": 0.13}
-    assert _why_not({**base, "ratio_to_oracle_median": 0.788}) == " (ratio 0.79)"
-    assert _why_not({**base, "trials_median": 17.5}) == " (17.5 trials)"
+    assert acceptance_misses(base) == []
+    assert acceptance_misses({**base, "ratio_to_oracle_median": 0.788}) == ["ratio 0.79"]
+    assert acceptance_misses({**base, "trials_median": 17.5}) == ["17.5 trials"]
     # the intact robot's best gait is also the damaged robot's best: "faster" is impossible
-    assert _why_not({**base, "beats_baseline": False, "baseline_speed": 0.13}) == \
-        " (= baseline, which is the oracle)"
-    assert _why_not({**base, "ratio_to_oracle_median": None, "beats_baseline": False}) == \
-        " (no valid trial; not above baseline)"
+    assert acceptance_misses({**base, "beats_baseline": False, "baseline_speed": 0.13}) == \
+        ["= baseline, which is the oracle"]
+    assert acceptance_misses({**base, "ratio_to_oracle_median": None,
+                              "beats_baseline": False}) == ["no valid trial", "not above baseline"]

@@ -24,18 +24,19 @@ def shipped_oracle_path() -> str:
                         "hexapod_oracle.npz")
 
 
-def _why_not(s: dict) -> str:
-    """Which of issue 4's three conditions a damage's summary misses, e.g. ' (ratio 0.79)'."""
-    why = []
+def acceptance_misses(s: dict) -> list[str]:
+    """Which of issue 4's conditions (>= 0.9 of the oracle, <= 15 trials, faster than the
+    intact robot's best gait) a damage's summary misses; empty = accepted."""
     ratio = s["ratio_to_oracle_median"]
+    misses = []
     if ratio is None or ratio < 0.9:
-        why.append(f"ratio {ratio:.2f}" if ratio is not None else "no valid trial")
+        misses.append(f"ratio {ratio:.2f}" if ratio is not None else "no valid trial")
     if s["trials_median"] > 15:
-        why.append(f"{s['trials_median']:g} trials")
+        misses.append(f"{s['trials_median']:g} trials")
     if not s["beats_baseline"]:
-        why.append("= baseline, which is the oracle" if s["baseline_speed"] >= s["oracle_speed"]
-                   else "not above baseline")
-    return f" ({'; '.join(why)})"
+        misses.append("= baseline, which is the oracle" if s["baseline_speed"] >= s["oracle_speed"]
+                      else "not above baseline")
+    return misses
 
 
 def add_arguments(p) -> None:
@@ -108,14 +109,13 @@ def run(args) -> int:
           "trials, beats baseline)")
     ok_all = True
     for s in summaries:
-        ok = (s["ratio_to_oracle_median"] is not None and s["ratio_to_oracle_median"] >= 0.9
-              and s["trials_median"] <= 15 and s["beats_baseline"])
-        ok_all &= ok
+        misses = acceptance_misses(s)
+        ok_all &= not misses
         print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {s['speed_found_median']:>9.4f} "
               f"{s['oracle_speed']:>7.4f} {s['ratio_to_oracle_median']:>6.3f} "
               f"{s['baseline_speed']:>8.4f} {s['random_search_15_speed_median']:>8.4f} "
-              f"{s['percentile_in_map_median']:>6.3f}  {'ok' if ok else 'NOT MET'}"
-              f"{_why_not(s) if not ok else ''}")
+              f"{s['percentile_in_map_median']:>6.3f}  "
+              f"{'NOT MET (' + '; '.join(misses) + ')' if misses else 'ok'}")
     print(f"speeds in m/s; oracle = best gait of the map on the damaged robot; baseline = the "
           f"intact robot's best gait on it; random15 = best of 15 random map gaits (median); "
           f"pctile = share of the map's gaits slower than IT&E's on the damaged robot\n"

@@ -94,7 +94,7 @@ class BlackDropsConfig:
     cart-pole within the 10-minute 2-core CPU budget (MJX, 20 s of interaction, seeds 0 / 1
     / 2 / 3 x 10 replicates): 8 / 3 / 4 / 5 of 10 solved by 20 s (6 / 2 / 2 / 3 by 16 s), 20
     of 40 in all, 371-443 s wall / 633-765 CPU-s per 10 replicates on an idle 2-core CPU. 12 000
-    evaluations (the default until session 5): 7 / 1 / 1 of 10 (9 of 30; 226 s per 10 on the
+    evaluations (the earlier default): 7 / 1 / 1 of 10 (9 of 30; 226 s per 10 on the
     idle CPU), and 14 of 32 on an H100 (seed 0). The optimiser is the limit, not the model:
     on the exact model (``prior="mi"``, 16 seeds) 12 000 evaluations reach the fast swing-up
     (model return >= 28 of ~32) in 5 runs and 48 000 in 8; lambda 16 / 128 / 256, 2-4
