@@ -13,12 +13,17 @@ import os
 NAME = "blackdrops"
 HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
 
+# learned episodes per system when --episodes is not given (see its help)
+DEFAULT_EPISODES = {"cartpole": 4, "pendubot": 8}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
-    parser.add_argument("--episodes", type=int, default=4,
-                        help="learned episodes after the random one (default 4: 20 s of "
-                             "interaction with the random 4-s episode, the acceptance budget)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="learned episodes after the random one (default: cart-pole 4, "
+                             "i.e. 20 s of interaction with the random 4-s episode, the "
+                             "acceptance budget; pendubot 8, i.e. 22.5 s, where GP-MI's "
+                             "median replicate is solved and plain Black-DROPS's is not)")
     parser.add_argument("--replicates", type=int, default=1)
     parser.add_argument("--prior", default="none", choices=("none", "fixed", "gpmi", "mi"),
                         help="GP mean: none (zero), fixed (simulator with the wrong phi0), "
@@ -58,6 +63,8 @@ def build_config(args):
     from jaxmdrl.policies import make_policy
     from jaxmdrl.utils import check
 
+    if args.episodes is None:
+        args.episodes = DEFAULT_EPISODES[args.system]
     check(args.episodes >= 1, "--episodes must be >= 1")
     check(args.replicates >= 1, "--replicates must be >= 1")
     task = bd.make_system(args.system, args.backend)

@@ -95,9 +95,11 @@ class BlackDropsConfig:
     / 2 / 3 x 10 replicates): 8 / 3 / 4 / 5 of 10 solved by 20 s (6 / 2 / 2 / 3 by 16 s), 20
     of 40 in all, 371-443 s wall / 633-765 CPU-s per 10 replicates on an idle 2-core CPU. 12 000
     evaluations (the earlier default): 7 / 1 / 1 of 10 (9 of 30; 226 s per 10 on the
-    idle CPU), and 14 of 32 on an H100 (seed 0). The optimiser is the limit, not the model:
-    on the exact model (``prior="mi"``, 16 seeds) 12 000 evaluations reach the fast swing-up
-    (model return >= 28 of ~32) in 5 runs and 48 000 in 8; lambda 16 / 128 / 256, 2-4
+    idle CPU), and 14 of 32 on an H100 (seed 0). On an H100 (32 replicates) 36 000
+    evaluations solve 9-12 of 32 (2 / 8 / 16 rollouts), and 200 000 evaluations 10 of 32:
+    in the learning loop a larger budget does not help, while on the exact model
+    (``prior="mi"``, 16 seeds) it does: 12 000 evaluations reach the fast swing-up
+    (model return >= 28 of ~32) in 5 runs and 48 000 in 8; there lambda 16 / 128 / 256, 2-4
     parallel restarts, sigma0 0.5 / 2 and a +/- 2 first draw do no better (discrete
     swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same 24 000 model
     rollouts, half the generations): 2 of 20, median 14.1, upper quartile 23.0. Averaging
