@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=None,
                         help="learned episodes after the random one (default: cart-pole 4, "
                              "i.e. 20 s of interaction with the random 4-s episode, the "
-                             "acceptance budget; pendubot 8, i.e. 22.5 s, where GP-MI's "
-                             "median replicate is solved and plain Black-DROPS's is not)")
+                             "acceptance budget; pendubot 8, i.e. 22.5 s, the README's "
+                             "GP-MI vs plain Black-DROPS comparison)")
     parser.add_argument("--replicates", type=int, default=1)
     parser.add_argument("--prior", default="none", choices=("none", "fixed", "gpmi", "mi"),
                         help="GP mean: none (zero), fixed (simulator with the wrong phi0), "
