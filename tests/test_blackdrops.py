@@ -185,3 +185,25 @@ def test_summary_interaction_to_solve_and_json_fields():
     np.testing.assert_allclose(s["reward_per_episode_median"], np.median(reward, 0))
     assert s["wall_s_per_episode_median"] == 3.5
     assert [r["interaction_s_to_solve"] for r in out["replicates"]] == [8.0, 16.0, None]
+
+
+def test_command_episode_defaults_per_system_and_refuses_bad_counts():
+    """``jaxmdrl blackdrops`` without ``--episodes``: 4 learned episodes on the cart-pole
+    (the 20-s acceptance budget), 8 on the pendubot; a non-positive count is a usage error
+    that names the flag."""
+    import argparse
+
+    from jaxmdrl.commands import blackdrops as cmd
+    from jaxmdrl.utils import UsageError
+
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    # (learned episodes, seconds of interaction with the random first episode)
+    for system, (expected, seconds) in (("cartpole", (4, 20.0)), ("pendubot", (8, 22.5))):
+        cfg = cmd.build_config(parser.parse_args(["--system", system, "--backend", "analytic"]))
+        assert cfg.episodes == expected
+        assert cfg.task.horizon_s * (cfg.episodes + 1) == pytest.approx(seconds)
+    cfg = cmd.build_config(parser.parse_args(["--system", "pendubot", "--episodes", "3"]))
+    assert cfg.episodes == 3
+    with pytest.raises(UsageError, match="--episodes"):
+        cmd.build_config(parser.parse_args(["--episodes", "0"]))

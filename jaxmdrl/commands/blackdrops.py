@@ -63,9 +63,8 @@ def build_config(args):
     from jaxmdrl.policies import make_policy
     from jaxmdrl.utils import check
 
-    if args.episodes is None:
-        args.episodes = DEFAULT_EPISODES[args.system]
-    check(args.episodes >= 1, "--episodes must be >= 1")
+    episodes = DEFAULT_EPISODES[args.system] if args.episodes is None else args.episodes
+    check(episodes >= 1, "--episodes must be >= 1")
     check(args.replicates >= 1, "--replicates must be >= 1")
     task = bd.make_system(args.system, args.backend)
     if args.phi0 is not None:
@@ -76,7 +75,7 @@ def build_config(args):
     if args.policy != "nn":
         policy = make_policy(args.policy, task.model_input_dim, task.action_dim,
                              max_u=task.MAX_U, input_limits=task.policy_input_limits())
-    kwargs = dict(task=task, policy=policy, episodes=args.episodes, prior=args.prior, phi0=phi0)
+    kwargs = dict(task=task, policy=policy, episodes=episodes, prior=args.prior, phi0=phi0)
     if args.rollouts is not None:
         check(args.rollouts >= 1, "--rollouts must be >= 1")
         kwargs["rollouts"] = args.rollouts
@@ -124,7 +123,7 @@ def run(args) -> int:
     out = bd.summarise(config, records, timings)
     out["summary"]["compile_s"] = driver.compile_s
     doc = {"command": NAME, "device": device_description(), "seed": args.seed,
-           "config": {"system": args.system, "episodes": args.episodes,
+           "config": {"system": args.system, "episodes": config.episodes,
                       "replicates": args.replicates, "prior": args.prior,
                       "phi0": list(config.phi0), "policy": args.policy,
                       "policy_params": config.policy.num_params, "rollouts": config.rollouts,
