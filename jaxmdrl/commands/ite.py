@@ -39,6 +39,11 @@ def acceptance_misses(s: dict) -> list[str]:
     return misses
 
 
+def _fmt(x, spec: str) -> str:
+    """``x`` formatted by ``spec``, or a dash of the same width when it is None (no valid trial)."""
+    return format(x, spec) if x is not None else format("-", spec.rstrip("f").split(".")[0])
+
+
 def add_arguments(p) -> None:
     p.add_argument("--map", default=None,
                    help="map from `jaxmdrl map-elites --task hexapod-duty` (default: the "
@@ -111,10 +116,10 @@ def run(args) -> int:
     for s in summaries:
         misses = acceptance_misses(s)
         ok_all &= not misses
-        print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {s['speed_found_median']:>9.4f} "
-              f"{s['oracle_speed']:>7.4f} {s['ratio_to_oracle_median']:>6.3f} "
+        print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {_fmt(s['speed_found_median'], '>9.4f')} "
+              f"{s['oracle_speed']:>7.4f} {_fmt(s['ratio_to_oracle_median'], '>6.3f')} "
               f"{s['baseline_speed']:>8.4f} {s['random_search_15_speed_median']:>8.4f} "
-              f"{s['percentile_in_map_median']:>6.3f}  "
+              f"{_fmt(s['percentile_in_map_median'], '>6.3f')}  "
               f"{'NOT MET (' + '; '.join(misses) + ')' if misses else 'ok'}")
     print(f"speeds in m/s; oracle = best gait of the map on the damaged robot; baseline = the "
           f"intact robot's best gait on it; random15 = best of 15 random map gaits (median); "
