@@ -115,6 +115,8 @@ def main():
     p.add_argument("--max-evals", type=int, default=None)
     p.add_argument("--popsize", type=int, default=None)
     p.add_argument("--rollouts", type=int, default=None)
+    p.add_argument("--starts", type=int, default=None,
+                   help="independent CMA-ES runs per optimisation (default: the config's)")
     p.add_argument("--ppo-steps", type=int, default=None, help="PPO budget in env steps")
     p.add_argument("--no-ppo", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="key of the replicates")
@@ -135,11 +137,12 @@ def main():
 
     if args.ppo_only is None:
         cfg, s, driver, total, cpu, records = run_blackdrops(
-            R, E, evals, seed=args.seed, popsize=popsize, rollouts=rollouts)
+            R, E, evals, seed=args.seed, popsize=popsize, rollouts=rollouts,
+            starts=args.starts)
         case = f"cartpole-R{R}-E{E}"
         common = dict(compile_s=driver.compile_s, replicates=R, seed=args.seed,
                       max_evals=cfg.max_evals,
-                      popsize=cfg.popsize, rollouts=cfg.rollouts)
+                      popsize=cfg.popsize, rollouts=cfg.rollouts, starts=cfg.starts)
         fit_med = float(np.median(s["model_fit_s_per_episode"]))
         opt_med = float(np.median(s["policy_opt_s_per_episode"]))
         rec.row(case, "model_fit_s_per_episode", "lower", fit_med, per_replicate=fit_med / R,

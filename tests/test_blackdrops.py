@@ -207,3 +207,30 @@ def test_command_episode_defaults_per_system_and_refuses_bad_counts():
     assert cfg.episodes == 3
     with pytest.raises(UsageError, match="--episodes"):
         cmd.build_config(parser.parse_args(["--episodes", "0"]))
+
+
+def test_parallel_starts_find_better_policies_on_the_exact_model():
+    # optimise_policy(starts=K): K independent CMA-ES runs side by side (vmapped), the
+    # answer picked by fresh model rollouts among their means and best-seen candidates.
+    # On the exact cart-pole model (prior "mi"), at the same budget per run, 4 starts give
+    # better policies than 1 (measured over these 8 keys: median model return 9.7 vs 7.8
+    # of ~32); the evaluation count reports the budget of all the starts
+    task = CartPole(backend="analytic")
+    medians = {}
+    for K in (1, 4):
+        cfg = bd.BlackDropsConfig(task=task, episodes=1, prior="mi", max_evals=600,
+                                  popsize=16, rollouts=1, starts=K).validate()
+
+        def one(k, cfg=cfg):
+            k1, k2, k3 = jax.random.split(k, 3)
+            st, _ = bd.init(k1, cfg)
+            st2, res = bd.optimise_policy(k2, cfg, st, st.log_phi)
+            ret = bd.model_returns(k3, cfg.replace(rollouts=32), st.log_phi,
+                                   st2.policy_params[None])[0]
+            return jnp.mean(ret), res.evals
+
+        ret, evals = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(31), 8))
+        medians[K] = float(np.median(ret))
+        # 38 generations of 16 (the run stops at the first generation past the budget)
+        np.testing.assert_array_equal(np.asarray(evals), K * 608)
+    assert medians[4] > medians[1] + 1.0, medians

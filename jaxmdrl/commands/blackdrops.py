@@ -43,6 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CMA-ES evaluations per optimisation (default: the config's)")
     parser.add_argument("--popsize", type=int, default=None,
                         help="CMA-ES initial population lambda0 (default: the config's)")
+    parser.add_argument("--starts", type=int, default=None,
+                        help="independent CMA-ES runs per policy optimisation, run side by "
+                             "side (vmapped) and the best kept by fresh model rollouts "
+                             "(default: the config's, 1; 4-8 pay off on a GPU)")
     parser.add_argument("--uncertainty", action="store_true",
                         help="UH-CMA-ES uncertainty handling (the reference's -u; off by "
                              "default: within the default budget it keeps CMA-ES from "
@@ -82,6 +86,9 @@ def build_config(args):
     if args.popsize is not None:
         check(args.popsize >= 4, "--popsize must be >= 4")
         kwargs["popsize"] = args.popsize
+    if args.starts is not None:
+        check(args.starts >= 1, "--starts must be >= 1")
+        kwargs["starts"] = args.starts
     if args.uncertainty:
         kwargs["uncertainty"] = True
     if args.uh_treatment is not None:
@@ -127,7 +134,7 @@ def run(args) -> int:
                       "replicates": args.replicates, "prior": args.prior,
                       "phi0": list(config.phi0), "policy": args.policy,
                       "policy_params": config.policy.num_params, "rollouts": config.rollouts,
-                      "max_evals": config.max_evals, "popsize": config.cmaes_config.lam0,
+                      "max_evals": config.max_evals, "starts": config.starts, "popsize": config.cmaes_config.lam0,
                       "uncertainty": config.uncertainty,
                       "uh_treatment": config.uh_treatment, "backend": args.backend,
                       "capacity": config.capacity},

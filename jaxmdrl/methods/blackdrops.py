@@ -132,6 +132,7 @@ class BlackDropsConfig:
     uh_treatment: str = static_field(default="sigma")
     max_evals: int = static_field(default=36000)
     select_rollouts: int = static_field(default=32)
+    starts: int = static_field(default=1)
     tolfun: float = static_field(default=1e-6)
     prior: str = static_field(default="none")
     phi0: tuple | None = static_field(default=None)
@@ -151,6 +152,7 @@ class BlackDropsConfig:
         check(self.prior in PRIORS, f"unknown prior {self.prior!r}; choose one of {PRIORS}")
         check(self.episodes >= 0, "episodes must be >= 0")
         check(self.rollouts >= 1, "rollouts must be >= 1")
+        check(self.starts >= 1, "starts must be >= 1")
         check(len(self.phi0) == len(self.task.PHI_NAMES),
               f"phi0 needs {len(self.task.PHI_NAMES)} values {self.task.PHI_NAMES}")
         check(all(v > 0 for v in self.phi0), "phi0 values must be positive")
@@ -395,25 +397,43 @@ def optimise_policy(key, config: BlackDropsConfig, state: BlackDropsState, model
     best-seen value is biased upwards by the noise that selected it.
     """
     b = config.bound
+    K = config.starts
     key_opt, key_sel = jax.random.split(key)
 
     def objective(k, X):
         return jnp.mean(model_returns(k, config, model, X), axis=-1)
 
-    res = cmaes.minimize(objective, state.policy_params, config.sigma0, key_opt,
-                         config=config.cmaes_config, maximize=True, noisy=True,
-                         lower=-b, upper=b, max_evals=config.max_evals,
-                         ftarget=float("inf"))  # no target (the default -inf is for minimising)
-    mean_x = cmaes.to_bounds(res.state.mean, -b, b)
-    mean_x = jnp.where(jnp.all(jnp.isfinite(mean_x)), mean_x, res.best_x)
+    def one_run(k, x0):
+        return cmaes.minimize(objective, x0, config.sigma0, k,
+                              config=config.cmaes_config, maximize=True, noisy=True,
+                              lower=-b, upper=b, max_evals=config.max_evals,
+                              ftarget=float("inf"))  # no target (-inf is for minimising)
+
+    # start 0 continues from the current parameters (the reference's warm start); the
+    # others from fresh small draws, so that they can land in other swing-up modes
+    if K == 1:  # (the same keys and program as before starts existed)
+        runs = jax.tree_util.tree_map(lambda a: a[None],
+                                      one_run(key_opt, state.policy_params))
+    else:
+        key_opt, key_x0 = jax.random.split(key_opt)
+        fresh = jax.vmap(lambda k: config.policy.random_params(k, config.init_bound))(
+            jax.random.split(key_x0, K))
+        x0s = fresh.at[0].set(state.policy_params)  # [K, D]
+        runs = jax.vmap(one_run)(jax.random.split(key_opt, K), x0s)  # leaves [K, ...]
+    mean_x = cmaes.to_bounds(runs.state.mean, -b, b)  # [K, D]
+    mean_x = jnp.where(jnp.all(jnp.isfinite(mean_x), -1, keepdims=True), mean_x, runs.best_x)
     if config.select_rollouts > 0:
-        cands = jnp.stack([mean_x, res.best_x])  # [2, D]
+        cands = jnp.concatenate([mean_x, runs.best_x])  # [2K, D]
         sel = config.replace(rollouts=config.select_rollouts)
         vals = jnp.mean(model_returns(key_sel, sel, model, cands), axis=-1)
         vals = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
-        best = cands[jnp.argmax(vals)]
+        pick = jnp.argmax(vals)
+        best, run = cands[pick], pick % K
     else:
-        best = mean_x if config.uncertainty else res.best_x
+        run = jnp.argmax(runs.best_f)
+        best = mean_x[run] if config.uncertainty else runs.best_x[run]
+    res = jax.tree_util.tree_map(lambda a: a[run], runs)
+    res = res.replace(evals=jnp.sum(runs.evals))  # the budget of all the starts
     return state.replace(policy_params=best), res
 
 
