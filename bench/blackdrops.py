@@ -11,9 +11,9 @@ carries no peer value.
     python bench/blackdrops.py --json out.json             # 10 replicates (GPU: 32), 4 episodes
     python bench/blackdrops.py --ppo-only 9.6 --json p.json  # only PPO, to a given reward
 
-Full mode uses the command's defaults (see ``jaxmdrl.methods.blackdrops.BlackDropsConfig``):
-CMA-ES lambda0 = 64, 2 model rollouts per evaluation, 36 000 evaluations, no uncertainty
-handling, the first optimisation from small weights (+/- 0.5), the policy seeing the
+Full mode uses the command's defaults (see ``jaxmdrl.methods.blackdrops.BlackDropsConfig``
+and ``SYSTEM_DEFAULTS``): 4 independent CMA-ES runs per optimisation, each lambda0 = 64,
+2 model rollouts per evaluation, 12 000 evaluations, no uncertainty handling, the first optimisation from small weights (+/- 0.5), the policy seeing the
 learned observation noise in model rollouts; 4 learned episodes (20 s of interaction);
 ``--max-evals`` raises the budget towards the reference's run-to-convergence CMA-ES. The
 driver fits and rolls out the GP on the rows in use per episode (one compile per episode,
@@ -126,19 +126,20 @@ def main():
     gpu = jax.devices()[0].platform == "gpu"
     R = args.replicates or (2 if args.quick else (32 if gpu else 10))
     E = args.episodes or (1 if args.quick else 4)
-    # full mode: the command's defaults on every device, so CPU and GPU rows compare (36 000
-    # evaluations of 2 rollouts: 20 of 40 MJX replicates solved by 20 s, seeds 0-3); quick
-    # mode: a small CI-size run (lambda0 16, one rollout, 600 evaluations)
+    # full mode: the command's defaults on every device, so CPU and GPU rows compare;
+    # quick mode: a small CI-size run (one CMA-ES run, lambda0 16, one rollout, 600
+    # evaluations)
     evals = args.max_evals or (600 if args.quick else None)
     popsize = args.popsize or (16 if args.quick else None)
     rollouts = args.rollouts or (1 if args.quick else None)
+    starts = args.starts or (1 if args.quick else None)
     ppo_steps = args.ppo_steps or (10_000 if args.quick else (2_000_000 if gpu else 300_000))
     rec = Recorder("blackdrops", quick=args.quick, peers=("brax",))
 
     if args.ppo_only is None:
         cfg, s, driver, total, cpu, records = run_blackdrops(
             R, E, evals, seed=args.seed, popsize=popsize, rollouts=rollouts,
-            starts=args.starts)
+            starts=starts)
         case = f"cartpole-R{R}-E{E}"
         common = dict(compile_s=driver.compile_s, replicates=R, seed=args.seed,
                       max_evals=cfg.max_evals,

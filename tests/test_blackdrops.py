@@ -189,8 +189,9 @@ def test_summary_interaction_to_solve_and_json_fields():
 
 def test_command_episode_defaults_per_system_and_refuses_bad_counts():
     """``jaxmdrl blackdrops`` without ``--episodes``: 4 learned episodes on the cart-pole
-    (the 20-s acceptance budget), 8 on the pendubot; a non-positive count is a usage error
-    that names the flag."""
+    (the 20-s acceptance budget), 8 on the pendubot; the cart-pole's policy search is 4
+    CMA-ES runs of 12 000 evaluations, the pendubot's one of 36 000 (flags override); a
+    non-positive count is a usage error that names the flag."""
     import argparse
 
     from jaxmdrl.commands import blackdrops as cmd
@@ -203,10 +204,16 @@ def test_command_episode_defaults_per_system_and_refuses_bad_counts():
         cfg = cmd.build_config(parser.parse_args(["--system", system, "--backend", "analytic"]))
         assert cfg.episodes == expected
         assert cfg.task.horizon_s * (cfg.episodes + 1) == pytest.approx(seconds)
+        assert (cfg.starts, cfg.max_evals) == {"cartpole": (4, 12000),
+                                               "pendubot": (1, 36000)}[system]
     cfg = cmd.build_config(parser.parse_args(["--system", "pendubot", "--episodes", "3"]))
     assert cfg.episodes == 3
+    cfg = cmd.build_config(parser.parse_args(["--starts", "2", "--max-evals", "500"]))
+    assert (cfg.starts, cfg.max_evals) == (2, 500)
     with pytest.raises(UsageError, match="--episodes"):
         cmd.build_config(parser.parse_args(["--episodes", "0"]))
+    with pytest.raises(UsageError, match="--starts"):
+        cmd.build_config(parser.parse_args(["--starts", "0"]))
 
 
 def test_parallel_starts_find_better_policies_on_the_exact_model():

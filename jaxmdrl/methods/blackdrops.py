@@ -82,15 +82,28 @@ class BlackDropsConfig:
     initial CMA-ES step size; ``popsize``: CMA-ES lambda0 (0 = 4 + 3 ln D, libcmaes'
     16 for the cart-pole network); ``max_restarts``: IPOP restarts; ``uh_treatment``: what
     uncertainty handling raises (``"sigma"``: libcmaes' step-size increase);
-    ``max_evals``: evaluation budget of one optimisation (candidate evaluations, each of
-    R rollouts); ``select_rollouts``: fresh rollouts that pick the answer of a run
-    (:func:`optimise_policy`); ``tolfun``: CMA-ES f-range stop (on returns); ``prior``: one of
-    ``PRIORS``; ``phi0``: the (wrong) simulator parameters the prior starts from;
-    ``fit``: :class:`jaxmdrl.gp.FitConfig`; ``mi_steps``: Adam steps of the one-step-error
-    fit (``prior="mi"``).
+    ``max_evals``: evaluation budget of one CMA-ES run (candidate evaluations, each of
+    R rollouts); ``starts``: independent CMA-ES runs per optimisation, side by side
+    (vmapped; the first from the current parameters, the others from fresh draws in
+    ``+/- init_bound``); ``select_rollouts``: fresh rollouts that pick the answer among
+    the runs' means and best-seen candidates (:func:`optimise_policy`); ``tolfun``:
+    CMA-ES f-range stop (on returns); ``prior``: one of ``PRIORS``; ``phi0``: the (wrong)
+    simulator parameters the prior starts from; ``fit``: :class:`jaxmdrl.gp.FitConfig`;
+    ``mi_steps``: Adam steps of the one-step-error fit (``prior="mi"``).
 
-    The defaults (lambda0 64, R = 2 rollouts, 36 000 evaluations, no uncertainty handling,
-    start in +/- 0.5, answer picked by 32 fresh rollouts) are the best measured for the
+    The cart-pole's settings (:data:`SYSTEM_DEFAULTS`, what :func:`system_config` and the
+    command use): 4 starts of 12 000 evaluations each. One CMA-ES run lands in a slow
+    swing-up mode (one pump more) about half the time whatever its budget (below), on the
+    exact model as in the loop; K runs with the answer picked by fresh rollouts miss only
+    if all K do. MJX, 20 s of interaction, solved by 20 s: 4 x 12 000 evaluations 8 / 10
+    (2-core CPU, seed 1; 510 s for 10 replicates, compile 78 s) and 23 / 32 (H100, seed 3;
+    1.5 s per episode for 32); 4 x 36 000: 8 / 10 and 9 / 10 (CPU, seeds 1, 2; ~1500 s per 10)
+    and 23 / 32 and 25 / 32 (H100, seeds 0, 3; 4.1-4.3 s per episode), where one run of
+    36 000 solved 3 / 10 and 4 / 10 (CPU, the same seeds) and 9-14 / 32 (H100).
+
+    The class defaults (one run: lambda0 64, R = 2 rollouts, 36 000 evaluations, no
+    uncertainty handling, start in +/- 0.5, answer picked by 32 fresh rollouts; the
+    pendubot's) were the best single-run settings measured for the
     cart-pole within the 10-minute 2-core CPU budget (MJX, 20 s of interaction, seeds 0 / 1
     / 2 / 3 x 10 replicates): 8 / 3 / 4 / 5 of 10 solved by 20 s (6 / 2 / 2 / 3 by 16 s), 20
     of 40 in all, 371-443 s wall / 633-765 CPU-s per 10 replicates on an idle 2-core CPU. 12 000
@@ -100,8 +113,8 @@ class BlackDropsConfig:
     in the learning loop a larger budget does not help, while on the exact model
     (``prior="mi"``, 16 seeds) it does: 12 000 evaluations reach the fast swing-up
     (model return >= 28 of ~32) in 5 runs and 48 000 in 8; there lambda 16 / 128 / 256, 2-4
-    parallel restarts, sigma0 0.5 / 2 and a +/- 2 first draw do no better (discrete
-    swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same 24 000 model
+    parallel runs sharing that budget, sigma0 0.5 / 2 and a +/- 2 first draw do no better
+    (discrete swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same 24 000 model
     rollouts, half the generations): 2 of 20, median 14.1, upper quartile 23.0. Averaging
     fewer rollouts costs less than CMA-ES loses by adapting half as often (exact model,
     8 seeds: median 12.2 vs 26.6, 0 vs 4 above 28); lambda0 32 at R = 4 x 6000 did better
@@ -180,10 +193,18 @@ def default_policy(task: EpisodicTask, hidden: int = 10) -> NNPolicy:
                        input_limits=task.policy_input_limits(), hidden=hidden, af=af)
 
 
+# Policy-search settings per system that differ from BlackDropsConfig's defaults. The
+# cart-pole: 4 independent CMA-ES runs of 12 000 evaluations each (see BlackDropsConfig);
+# the pendubot keeps one run of 36 000 (GP-MI measured there; 4 starts unmeasured).
+SYSTEM_DEFAULTS = {"cartpole": dict(starts=4, max_evals=12000)}
+
+
 def system_config(task: EpisodicTask, policy=None, **kwargs) -> "BlackDropsConfig":
-    """A :class:`BlackDropsConfig` with the defaults used for ``task`` (None values are
-    dropped, so CLI arguments can be passed through)."""
+    """A :class:`BlackDropsConfig` with the defaults used for ``task``
+    (:data:`SYSTEM_DEFAULTS`, then ``kwargs``; None values are dropped, so CLI arguments
+    can be passed through)."""
     kwargs = {k: v for k, v in kwargs.items() if v is not None}
+    kwargs = {**SYSTEM_DEFAULTS.get(task.ASSET, {}), **kwargs}
     return BlackDropsConfig(task=task, policy=policy, **kwargs)
 
 
