@@ -40,13 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model rollouts averaged per CMA-ES evaluation (default: the "
                              "config's, 2)")
     parser.add_argument("--max-evals", type=int, default=None,
-                        help="CMA-ES evaluations per optimisation (default: the config's)")
+                        help="evaluations of each CMA-ES run (default: the system's, "
+                             "cart-pole 12,000, pendubot 36,000)")
     parser.add_argument("--popsize", type=int, default=None,
                         help="CMA-ES initial population lambda0 (default: the config's)")
     parser.add_argument("--starts", type=int, default=None,
                         help="independent CMA-ES runs per policy optimisation, run side by "
                              "side (vmapped) and the best kept by fresh model rollouts "
-                             "(default: the config's, 1; 4-8 pay off on a GPU)")
+                             "(default: the system's, cart-pole 4, pendubot 1)")
     parser.add_argument("--uncertainty", action="store_true",
                         help="UH-CMA-ES uncertainty handling (the reference's -u; off by "
                              "default: within the default budget it keeps CMA-ES from "
