@@ -95,8 +95,8 @@ class BlackDropsConfig:
     command use): 4 starts of 12 000 evaluations each. One CMA-ES run lands in a slow
     swing-up mode (one pump more) about half the time whatever its budget (below), on the
     exact model as in the loop; K runs with the answer picked by fresh rollouts miss only
-    if all K do. MJX, 20 s of interaction, solved by 20 s: 4 x 12 000 evaluations 8 / 10 and
-    7 / 10 (2-core CPU, seeds 1, 2; 510-520 s for 10 replicates) and 23 / 32 (H100, seed 3;
+    if all K do. MJX, 20 s of interaction, solved by 20 s: 4 x 12 000 evaluations 8 / 8 / 7
+    of 10 (2-core CPU, seeds 0 / 1 / 2; 428-520 s for 10 replicates) and 23 / 32 (H100, seed 3;
     1.5 s per episode for 32); 4 x 36 000: 8 / 10 and 9 / 10 (CPU, seeds 1, 2; ~1500 s per 10)
     and 23 / 32 and 25 / 32 (H100, seeds 0, 3; 4.1-4.3 s per episode), where one run of
     36 000 solved 3 / 10 and 4 / 10 (CPU, the same seeds) and 9-14 / 32 (H100).
