@@ -241,3 +241,53 @@ def test_parallel_starts_find_better_policies_on_the_exact_model():
         # 38 generations of 16 (the run stops at the first generation past the budget)
         np.testing.assert_array_equal(np.asarray(evals), K * 608)
     assert medians[4] > medians[1] + 1.0, medians
+
+
+def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeypatch):
+    """The command rewrites its JSON after every episode ("complete": false until the
+    last), so a run stopped mid-way keeps what it measured (here a driver with made-up
+    records that is interrupted in its second learned episode)."""
+    import argparse
+    import json
+
+    from jaxmdrl.commands import blackdrops as cmd
+
+    R, interrupt_after = 3, [None]
+
+    def record(episode):
+        return bd.EpisodeRecord(
+            reward=np.full(R, float(episode)), rewards=np.zeros((R, 40)),
+            solved=np.array([episode >= 2, False, False]),
+            interaction_s=np.full(R, 4.0 * (episode + 1)), model_reward=np.zeros(R),
+            evals=np.zeros(R, int), phi=np.tile(np.asarray(CartPole.PHI_TRUE), (R, 1)),
+            lml=np.zeros(R))
+
+    class FakeRun:
+        def __init__(self, config, key, replicates):
+            self.config, self.first, self.compile_s = config, record(0), 1.5
+
+        def episodes(self):
+            for e in range(1, self.config.episodes + 1):
+                if interrupt_after[0] is not None and e > interrupt_after[0]:
+                    raise KeyboardInterrupt
+                yield {"record": record(e), "fit_s": 0.1, "opt_s": 0.2, "run_s": 0.3}
+
+    monkeypatch.setattr(bd, "ReplicatedRun", FakeRun)
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    path = tmp_path / "bd.json"
+    args = parser.parse_args(["--backend", "analytic", "--episodes", "3", "--replicates",
+                              str(R), "--json", str(path)])
+    interrupt_after[0] = 1
+    with pytest.raises(KeyboardInterrupt):
+        cmd.run(args)
+    doc = json.loads(path.read_text())
+    assert doc["complete"] is False
+    assert doc["summary"]["reward_per_episode_median"] == [0.0, 1.0]  # random + 1 learned
+    interrupt_after[0] = None
+    assert cmd.run(args) == 0
+    doc = json.loads(path.read_text())
+    assert doc["complete"] is True
+    assert doc["summary"]["reward_per_episode_median"] == [0.0, 1.0, 2.0, 3.0]
+    assert doc["replicates"][0]["episodes_to_solve"] == 3  # solved from learned episode 2
+    assert doc["config"]["starts"] == 4

@@ -57,7 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="mjx", choices=("mjx", "analytic"),
                         help="how the 'real' system is stepped (default MJX)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", default=None, help="write the summary JSON here")
+    parser.add_argument("--json", default=None,
+                        help="write the summary JSON here (rewritten after every episode, "
+                             "\"complete\": false until the last)")
     parser.add_argument("--plot", default=None,
                         help="reward-vs-interaction-time plot (default: next to --json, .png)")
 
@@ -114,6 +116,26 @@ def run(args) -> int:
           f"D={config.policy.num_params} capacity={config.capacity} | random episode: reward "
           f"median {np.median(r0):.2f} | compile {driver.compile_s:.1f} s", flush=True)
     recs, timings = [driver.first], []
+
+    def document(complete: bool) -> dict:
+        records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+        out = bd.summarise(config, records, timings)
+        out["summary"]["compile_s"] = driver.compile_s
+        return {"command": NAME, "device": device_description(), "seed": args.seed,
+                # False while episodes remain: the file is rewritten after every episode,
+                # so a run that is stopped keeps the episodes it finished
+                "complete": complete,
+                "config": {"system": args.system, "episodes": config.episodes,
+                           "replicates": args.replicates, "prior": args.prior,
+                           "phi0": list(config.phi0), "policy": args.policy,
+                           "policy_params": config.policy.num_params,
+                           "rollouts": config.rollouts, "max_evals": config.max_evals,
+                           "starts": config.starts, "popsize": config.cmaes_config.lam0,
+                           "uncertainty": config.uncertainty,
+                           "uh_treatment": config.uh_treatment, "backend": args.backend,
+                           "capacity": config.capacity},
+                **out}
+
     for i, out in enumerate(driver.episodes(), start=1):
         rec = out["record"]
         recs.append(rec)
@@ -127,19 +149,10 @@ def run(args) -> int:
         if config.prior in ("fixed", "gpmi", "mi"):
             line += "  phi " + " ".join(f"{v:.3f}" for v in np.median(np.asarray(rec.phi), 0))
         print(line, flush=True)
-    records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
-    out = bd.summarise(config, records, timings)
-    out["summary"]["compile_s"] = driver.compile_s
-    doc = {"command": NAME, "device": device_description(), "seed": args.seed,
-           "config": {"system": args.system, "episodes": config.episodes,
-                      "replicates": args.replicates, "prior": args.prior,
-                      "phi0": list(config.phi0), "policy": args.policy,
-                      "policy_params": config.policy.num_params, "rollouts": config.rollouts,
-                      "max_evals": config.max_evals, "starts": config.starts, "popsize": config.cmaes_config.lam0,
-                      "uncertainty": config.uncertainty,
-                      "uh_treatment": config.uh_treatment, "backend": args.backend,
-                      "capacity": config.capacity},
-           **out}
+        if args.json and i < config.episodes:
+            write_json_atomic(args.json, document(complete=False))
+    doc = document(complete=True)
+    out = {"summary": doc["summary"]}
     s = out["summary"]
     print(f"solved {s['solved_fraction'] * 100:.0f}% | interaction to solve (median) "
           f"{s['interaction_s_to_solve_median']} s | wall per episode "
