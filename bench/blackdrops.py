@@ -13,8 +13,9 @@ carries no peer value.
 
 Full mode uses the command's defaults (see ``jaxmdrl.methods.blackdrops.BlackDropsConfig``
 and ``SYSTEM_DEFAULTS``): 4 independent CMA-ES runs per optimisation, each lambda0 = 64,
-2 model rollouts per evaluation, 12 000 evaluations, no uncertainty handling, the first optimisation from small weights (+/- 0.5), the policy seeing the
-learned observation noise in model rollouts; 4 learned episodes (20 s of interaction);
+2 model rollouts per evaluation, 12 000 evaluations, no uncertainty handling, the first
+optimisation from small weights (+/- 0.5), the policy seeing the learned observation noise
+in model rollouts; 4 learned episodes (20 s of interaction);
 ``--max-evals`` raises the budget towards the reference's run-to-convergence CMA-ES. The
 driver fits and rolls out the GP on the rows in use per episode (one compile per episode,
 counted in ``compile_s``), so the per-episode fit and optimisation seconds grow with the

@@ -152,8 +152,7 @@ def run(args) -> int:
         if args.json and i < config.episodes:
             write_json_atomic(args.json, document(complete=False))
     doc = document(complete=True)
-    out = {"summary": doc["summary"]}
-    s = out["summary"]
+    s = doc["summary"]
     print(f"solved {s['solved_fraction'] * 100:.0f}% | interaction to solve (median) "
           f"{s['interaction_s_to_solve_median']} s | wall per episode "
           f"{s.get('wall_s_per_episode_median', 0):.1f} s | compile {driver.compile_s:.1f} s "

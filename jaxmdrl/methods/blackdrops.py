@@ -114,9 +114,9 @@ class BlackDropsConfig:
     (``prior="mi"``, 16 seeds) it does: 12 000 evaluations reach the fast swing-up
     (model return >= 28 of ~32) in 5 runs and 48 000 in 8; there lambda 16 / 128 / 256, 2-4
     parallel runs sharing that budget, sigma0 0.5 / 2 and a +/- 2 first draw do no better
-    (discrete swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same 24 000 model
-    rollouts, half the generations): 2 of 20, median 14.1, upper quartile 23.0. Averaging
-    fewer rollouts costs less than CMA-ES loses by adapting half as often (exact model,
+    (discrete swing-up modes: one pump more or less). R = 4 x 6000 evaluations (the same
+    24 000 model rollouts, half the generations): 2 of 20, median 14.1, upper quartile
+    23.0. Averaging fewer rollouts costs less than CMA-ES loses by adapting half as often (exact model,
     8 seeds: median 12.2 vs 26.6, 0 vs 4 above 28); lambda0 32 at R = 4 x 6000 did better
     on the exact model (3 of 8) but not in the loop (1 of 10, median 12.0). The reference
     (``-m -1 -r 1 -b 5 -e 1 -u -s``) lets a lambda-16 UH-CMA-ES on single rollouts run to
@@ -406,7 +406,10 @@ def model_returns(key, config: BlackDropsConfig, model, params):
 def optimise_policy(key, config: BlackDropsConfig, state: BlackDropsState, model):
     """Policy optimisation on the model: maximise the mean return of R stochastic
     rollouts with IPOP-CMA-ES (bounds, elitism, optional uncertainty handling), from the
-    current parameters. Returns ``(state, result)`` with a :class:`jaxmdrl.cmaes.CMAESResult`.
+    current parameters; with ``config.starts`` K > 1, K independent runs side by side
+    (vmapped), the others from fresh draws in ``+/- init_bound``. Returns
+    ``(state, result)`` with the :class:`jaxmdrl.cmaes.CMAESResult` of the run that gave
+    the answer (its ``evals`` the count of all K runs).
 
     The answer is chosen between the two recommendations of a noisy CMA-ES run, the
     distribution mean (limbo's answer with uncertainty handling) and the best-seen
