@@ -13,10 +13,6 @@ import os
 NAME = "blackdrops"
 HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
 
-# learned episodes per system when --episodes is not given (see its help)
-DEFAULT_EPISODES = {"cartpole": 4, "pendubot": 8}
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
     parser.add_argument("--episodes", type=int, default=None,
@@ -70,8 +66,9 @@ def build_config(args):
     from jaxmdrl.policies import make_policy
     from jaxmdrl.utils import check
 
-    episodes = DEFAULT_EPISODES[args.system] if args.episodes is None else args.episodes
-    check(episodes >= 1, "--episodes must be >= 1")
+    # unset flags stay None: bd.system_config fills in the system's defaults
+    if args.episodes is not None:
+        check(args.episodes >= 1, "--episodes must be >= 1")
     check(args.replicates >= 1, "--replicates must be >= 1")
     task = bd.make_system(args.system, args.backend)
     if args.phi0 is not None:
@@ -82,7 +79,8 @@ def build_config(args):
     if args.policy != "nn":
         policy = make_policy(args.policy, task.model_input_dim, task.action_dim,
                              max_u=task.MAX_U, input_limits=task.policy_input_limits())
-    kwargs = dict(task=task, policy=policy, episodes=episodes, prior=args.prior, phi0=phi0)
+    kwargs = dict(task=task, policy=policy, episodes=args.episodes, prior=args.prior,
+                  phi0=phi0)
     if args.rollouts is not None:
         check(args.rollouts >= 1, "--rollouts must be >= 1")
         kwargs["rollouts"] = args.rollouts

@@ -193,10 +193,13 @@ def default_policy(task: EpisodicTask, hidden: int = 10) -> NNPolicy:
                        input_limits=task.policy_input_limits(), hidden=hidden, af=af)
 
 
-# Policy-search settings per system that differ from BlackDropsConfig's defaults. The
-# cart-pole: 4 independent CMA-ES runs of 12 000 evaluations each (see BlackDropsConfig);
-# the pendubot keeps one run of 36 000 (GP-MI measured there; 4 starts unmeasured).
-SYSTEM_DEFAULTS = {"cartpole": dict(starts=4, max_evals=12000)}
+# Settings per system that differ from BlackDropsConfig's defaults (what the command, the
+# bench and the notebook use). Learned episodes: the cart-pole's 4 are the 20-s acceptance
+# budget, the pendubot gets 8 (GP-MI solves 6 of 10 within them, seed 0). Policy search:
+# the cart-pole runs 4 independent CMA-ES runs of 12 000 evaluations (see
+# BlackDropsConfig); the pendubot keeps one run of 36 000 (4 starts unmeasured there).
+SYSTEM_DEFAULTS = {"cartpole": dict(episodes=4, starts=4, max_evals=12000),
+                   "pendubot": dict(episodes=8)}
 
 
 def system_config(task: EpisodicTask, policy=None, **kwargs) -> "BlackDropsConfig":
