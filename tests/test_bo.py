@@ -134,9 +134,14 @@ def _bo_runs(problem: str, acq_name: str):
     space = bo.Box(jnp.zeros(dim), jnp.ones(dim))
     params = gp.init_params(gp.Matern52ARD.create(dim, lengthscale=0.3), gp.DataMean(), 1,
                             noise=1e-4)
+    # Length-scales get BoTorch's Gamma(3, 6) prior (inputs in the unit cube). Maximum
+    # likelihood alone lets a run that has only seen the basin of Hartmann-6's 3.20 local
+    # maximum fit length-scales of 5-10 on two dimensions and stop exploring them: 4-5 of
+    # these 10 seeds end there with it (float32), 4 with the prior (~1 in 3 over seeds 0-2).
+    fit = gp.FitConfig(restarts=2, max_steps=30, lengthscale_bounds=(1e-2, 1e2),
+                       lengthscale_prior=(3.0, 6.0) if dim == 6 else None)
     config = bo.BOConfig(acquisition=acq, max_trials=budget, num_init=5 if dim == 2 else 10,
-                         hp_period=5, fit=gp.FitConfig(restarts=2, max_steps=30,
-                                                       lengthscale_bounds=(1e-2, 1e2)))
+                         hp_period=5, fit=fit)
     run = jax.jit(jax.vmap(lambda k: bo.bo_run(k, params, fn, space, config)[0].best_y))
     return np.asarray(run(jax.random.split(jax.random.key(0), SEEDS)))
 

@@ -316,3 +316,64 @@ def test_pilco_penalty_hand_computed():
                             noise=np.exp(-2.0))
     val = gp.pilco_penalty(params, jnp.ones(1), power=2.0)
     np.testing.assert_allclose(val, 1 / np.log(100) ** 2 + 1 / np.log(500) ** 2, rtol=1e-5)
+
+
+def test_lbfgs_vmapped_starts_follow_their_own_iterates_and_reach_the_minimum(x64):
+    """Rosenbrock from 6 starts: the vmapped run (one function evaluation per loop pass, so
+    each start pays only for its own line searches) gives every start exactly the iterates
+    of its own unbatched run, and each reaches scipy's L-BFGS-B minimum (1, 1)."""
+    from scipy.optimize import minimize
+
+    from jaxmdrl.gp._lbfgs import lbfgs_minimise
+
+    def rosen(x):
+        return 100.0 * (x[1] - x[0] ** 2) ** 2 + (1.0 - x[0]) ** 2
+
+    starts = jnp.array([[-1.2, 1.0], [2.0, 2.0], [0.0, 0.0], [-0.5, 2.5], [1.5, -1.0],
+                        [3.0, 9.5]])
+    run = jax.jit(lambda x0: lbfgs_minimise(rosen, x0, 300, 1e-10))
+    xs, fs, steps = jax.vmap(run)(starts)
+    for i, x0 in enumerate(starts):
+        x1, f1, s1 = run(x0)
+        np.testing.assert_allclose(xs[i], x1, rtol=0, atol=1e-12)
+        assert int(steps[i]) == int(s1)
+        ref = minimize(lambda z: float(rosen(jnp.asarray(z))), np.asarray(x0), method="L-BFGS-B")
+        assert float(fs[i]) <= ref.fun + 1e-10, (float(fs[i]), ref.fun)
+        np.testing.assert_allclose(xs[i], [1.0, 1.0], atol=1e-4)
+    assert len(set(np.asarray(steps).tolist())) > 1  # the starts really took different paths
+
+
+def test_gamma_lengthscale_prior_gives_the_map_estimate(x64):
+    """FitConfig(lengthscale_prior=(a, b)) maximises LML + log Gamma(l; a, b): compared
+    with scipy's L-BFGS-B on a NumPy float64 transcription (R&W eq. 5.8 + the prior), from
+    several starts; the prior moves the length-scale towards its mode (a - 1) / b."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(11)
+    X = rng.uniform(0, 1, (25, 1))
+    y = np.sin(6 * X[:, 0]) + 0.1 * rng.normal(size=25)
+    a, b = 3.0, 6.0
+
+    def np_objective(theta, prior=True):
+        ls, var, noise = np.exp(theta)
+        K = np_se_ard(X, X, ls, var) + noise * np.eye(25)
+        L = np.linalg.cholesky(K)
+        alpha = np.linalg.solve(L.T, np.linalg.solve(L, y))
+        lml = -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 12.5 * np.log(2 * np.pi)
+        return -lml + (((1 - a) * theta[0] + b * ls) if prior else 0.0)
+
+    refs = [minimize(np_objective, t0, method="L-BFGS-B")
+            for t0 in ([0.0, 0.0, -2.0], [-2.0, 1.0, -4.0], [1.0, -1.0, -1.0])]
+    ref = min(refs, key=lambda r: r.fun)
+    params = gp.init_params(gp.SquaredExpARD.create(1), gp.ZeroMean(), 1, noise=0.1)
+    data = gp.data_from_arrays(X, y, capacity=32)
+    config = gp.FitConfig(restarts=4, max_steps=300, tol=1e-9, lengthscale_prior=(a, b))
+    fitted, info = jax.jit(gp.fit, static_argnums=3)(jax.random.key(0), params, data, config)
+    theta = np.array([float(fitted.kernel.log_lengthscale[0, 0]),
+                      float(fitted.kernel.log_variance[0]), float(fitted.log_noise[0])])
+    assert np_objective(theta) <= ref.fun + 1e-6, (np_objective(theta), ref.fun)
+    np.testing.assert_allclose(theta, ref.x, atol=2e-3)
+    plain, _ = jax.jit(gp.fit, static_argnums=3)(jax.random.key(0), params, data,
+                                                 gp.FitConfig(restarts=4, max_steps=300))
+    ls_map, ls_ml = np.exp(theta[0]), float(np.exp(plain.kernel.log_lengthscale[0, 0]))
+    assert abs(ls_map - (a - 1) / b) < abs(ls_ml - (a - 1) / b), (ls_map, ls_ml)

@@ -43,7 +43,12 @@ class FitConfig:
     1e-10 in float64, 1e-5 in float32, where a smaller noise makes the Cholesky fail);
     ``penalty``: add the PILCO length-scale / signal-to-noise penalty;
     ``lengthscale_bounds``: optional ``(lo, hi)`` for every ARD length-scale (input units;
-    e.g. to keep a BO model from the white-noise optimum with tiny length-scales).
+    e.g. to keep a BO model from the white-noise optimum with tiny length-scales);
+    ``lengthscale_prior``: optional ``(a, b)``, a Gamma prior of shape a and rate b on every
+    length-scale (input units; the fit is then a MAP estimate). BoTorch's (3, 6) on inputs
+    scaled to the unit cube (mode 1/3, mean 1/2) keeps a BO model that has only seen one
+    basin from declaring the other dimensions irrelevant (length-scales of 5-10 on
+    Hartmann-6, which stop all exploration along them).
     """
 
     optimizer: str = static_field(default="lbfgs")
@@ -60,6 +65,7 @@ class FitConfig:
     ls_ratio: float = static_field(default=100.0)
     snr: float = static_field(default=500.0)
     lengthscale_bounds: tuple | None = static_field(default=None)
+    lengthscale_prior: tuple | None = static_field(default=None)
 
 
 @dataclass
@@ -91,6 +97,12 @@ def pilco_penalty(params: GPParams, x_std, power=30.0, ls_ratio=100.0, snr=500.0
         total = total + jnp.sum(((log_ls - jnp.log(x_std)) / math.log(ls_ratio)) ** power)
         total = total + jnp.sum(((0.5 * log_var - log_sn) / math.log(snr)) ** power)
     return total
+
+
+def gamma_neg_log_prior(log_x, a, b):
+    """``-sum log Gamma(x; shape a, rate b)`` over ``x = exp(log_x)``, up to a constant:
+    ``sum((1 - a) log x + b x)``. The prior is on ``x`` itself (no Jacobian of the log)."""
+    return jnp.sum((1.0 - a) * log_x + b * jnp.exp(log_x))
 
 
 def _log_signal(p: GPParams, X):
@@ -189,6 +201,9 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
                 lo, hi = (math.log(b) for b in config.lengthscale_bounds)
                 val = val + _HINGE * sum(_hinge(ls, lo, hi)
                                          for ls, _ in p.kernel.stationary_parts())
+            if config.lengthscale_prior is not None:
+                val = val + sum(gamma_neg_log_prior(ls, *config.lengthscale_prior)
+                                for ls, _ in p.kernel.stationary_parts())
             val = val / n
             return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))
         return objective

@@ -57,28 +57,36 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
     def cond(c):
         return (c["i"] <= max_steps) & ~c["stop"]
 
+    # One function evaluation per pass of the loop: a pass either starts an iteration
+    # (new direction, first trial step) or takes the next backtracking step of the
+    # current one. Under ``vmap`` (restarts, outputs, replicates) every member of the
+    # batch then pays for its own evaluations only, not for the longest line search in
+    # the batch at every iteration; each member's iterates are those of the nested form.
     def body(c):
         x, f, g = c["x"], c["f"], c["g"]
-        d = direction(g, c["S"], c["Y"], c["rho"], c["k"], c["head"])
-        gd = jnp.dot(g, d)
-        bad = ~(gd < 0) | ~jnp.all(jnp.isfinite(d))
-        d = jnp.where(bad, -g, d)
-        gd = jnp.where(bad, -jnp.dot(g, g), gd)
+        fresh = c["j"] == 0
+        d_new = direction(g, c["S"], c["Y"], c["rho"], c["k"], c["head"])
+        gd_new = jnp.dot(g, d_new)
+        bad_new = ~(gd_new < 0) | ~jnp.all(jnp.isfinite(d_new))
+        d_new = jnp.where(bad_new, -g, d_new)
+        gd_new = jnp.where(bad_new, -jnp.dot(g, g), gd_new)
         # first step (no curvature yet): a unit-length move
-        t0 = jnp.where((c["k"] == 0) | bad, 1.0 / jnp.maximum(jnp.linalg.norm(g), 1e-30), 1.0)
+        t_new = jnp.where((c["k"] == 0) | bad_new,
+                          1.0 / jnp.maximum(jnp.linalg.norm(g), 1e-30), 1.0)
+        d = jnp.where(fresh, d_new, c["d"])
+        gd = jnp.where(fresh, gd_new, c["gd"])
+        bad = jnp.where(fresh, bad_new, c["bad"])
+        t = jnp.where(fresh, t_new, 0.5 * c["t"])
+        fn, gn = vg(x + t * d)
+        j = c["j"] + 1
+        armijo = fn <= f + 1e-4 * t * gd
+        # steepest descent (first step, or after a failed quasi-Newton step) gets twice the
+        # halvings: its unit-length first trial can sit ~1e4 too far out against the
+        # bound hinges, and its failure ends the run
+        limit = jnp.where(bad | (c["k"] == 0), 2 * max_backtracks, max_backtracks)
+        searching = (j < limit) & ~armijo
 
-        def ls_cond(s):
-            t, fn, gn, j = s
-            return (j == 0) | ((j < max_backtracks) & ~(fn <= f + 1e-4 * t * gd))
-
-        def ls_body(s):
-            t, _, _, j = s
-            t = jnp.where(j == 0, t, 0.5 * t)
-            fn, gn = vg(x + t * d)
-            return t, fn, gn, j + 1
-
-        t, fn, gn, _ = jax.lax.while_loop(ls_cond, ls_body, (t0, f, g, 0))
-        ok = (fn <= f + 1e-4 * t * gd) & jnp.isfinite(fn) & jnp.all(jnp.isfinite(gn))
+        ok = armijo & jnp.isfinite(fn) & jnp.all(jnp.isfinite(gn))
         first = ~jnp.isfinite(f)
         x_new = jnp.where(ok, x + t * d, x)
         f_new = jnp.where(ok, fn, f)
@@ -95,15 +103,20 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
         retry = ~ok & ~first & (c["k"] > 0) & ~bad
         stop = (~ok & ~retry) | (jnp.linalg.norm(g_new) < tol)
         k_new = jnp.where(store, jnp.minimum(c["k"] + 1, m), c["k"])
-        return {"x": x_new, "f": f_new, "g": g_new, "S": S, "Y": Y, "rho": rho,
+        done = {"x": x_new, "f": f_new, "g": g_new, "S": S, "Y": Y, "rho": rho,
                 "k": jnp.where(retry, 0, k_new),
-                "head": jnp.where(store, (head + 1) % m, head), "i": c["i"] + 1, "stop": stop}
+                "head": jnp.where(store, (head + 1) % m, head), "i": c["i"] + 1,
+                "stop": stop, "j": jnp.asarray(0), "t": t, "d": d, "gd": gd, "bad": bad}
+        more = dict(c, j=j, t=t, d=d, gd=gd, bad=bad)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(searching, a, b), more, done)
 
     # Iteration 0 evaluates f and its gradient at x0 (f = inf, g = 0 make its "step" a
     # zero move that is always accepted), so ``vg`` is traced once, inside the loop.
     init = {"x": flat0, "f": jnp.asarray(jnp.inf, dtype), "g": jnp.zeros_like(flat0),
             "S": jnp.zeros((m, n), dtype), "Y": jnp.zeros((m, n), dtype),
             "rho": jnp.zeros(m, dtype), "k": jnp.asarray(0), "head": jnp.asarray(0),
-            "i": jnp.asarray(0), "stop": jnp.asarray(False)}
+            "i": jnp.asarray(0), "stop": jnp.asarray(False), "j": jnp.asarray(0),
+            "t": jnp.asarray(1.0, dtype), "d": jnp.zeros_like(flat0),
+            "gd": jnp.asarray(0.0, dtype), "bad": jnp.asarray(False)}
     out = jax.lax.while_loop(cond, body, init)
     return unravel(out["x"]), out["f"], jnp.maximum(out["i"] - 1, 0)

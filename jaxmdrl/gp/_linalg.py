@@ -9,6 +9,8 @@ Stability of Numerical Algorithms*, 2nd ed., sec. 14.2), as batched matrix produ
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
@@ -59,24 +61,10 @@ def _cholesky_jvp(primals, tangents):
     return L, L @ phi
 
 
-@full_precision
-def tril_inverse(L):
-    """Inverse of a lower-triangular ``L [C, C]`` with nonzero diagonal -> ``[C, C]``.
-
-    Blocks of size s are merged in pairs, level by level: for
-    ``[[A, 0], [B, D]]`` the inverse is ``[[A^-1, 0], [-D^-1 B A^-1, D^-1]]``; every level
-    is one batched matrix product over all pairs, ``ceil(log2 C)`` levels.
-    """
-    C = L.shape[-1]
-    P = 1
-    while P < C:
-        P *= 2
-    if P != C:
-        Lp = jnp.eye(P, dtype=L.dtype).at[:C, :C].set(L)
-    else:
-        Lp = L
-    inv = (1.0 / jnp.diagonal(Lp)).reshape(P, 1, 1)  # inverses of the diagonal blocks
-    s = 1
+def _merge_levels(Lp, inv, s):
+    """Merge inverses of the diagonal ``s``-blocks ``inv [P/s, s, s]`` of a lower-triangular
+    ``Lp [P, P]`` (``P = s 2^k``) in pairs, level by level, into ``Lp^-1``."""
+    P = Lp.shape[-1]
     while s < P:
         nb = P // (2 * s)
         x = Lp.reshape(nb, 2, s, nb, 2, s)
@@ -89,5 +77,38 @@ def tril_inverse(L):
         bottom = jnp.concatenate([off, D_inv], axis=2)
         inv = jnp.concatenate([top, bottom], axis=1)  # [nb, 2s, 2s]
         s *= 2
-    out = inv[0]
-    return out[:C, :C] if P != C else out
+    return inv[0]
+
+
+def _pad_identity(L, P):
+    C = L.shape[-1]
+    return L if P == C else jnp.eye(P, dtype=L.dtype).at[:C, :C].set(L)
+
+
+@full_precision
+def tril_inverse(L):
+    """Inverse of a lower-triangular ``L [C, C]`` with nonzero diagonal -> ``[C, C]``.
+
+    Blocks of size s are merged in pairs, level by level: for
+    ``[[A, 0], [B, D]]`` the inverse is ``[[A^-1, 0], [-D^-1 B A^-1, D^-1]]``; every level
+    is one batched matrix product over all pairs. ``L`` is padded with an identity block
+    to ``P = b 2^k`` with base blocks of ``b <= 8`` rows (150 -> 160 = 5 x 32, not
+    256), the base blocks inverted the same way from their diagonals.
+    """
+    C = L.shape[-1]
+    if C <= 8:
+        P = 1
+        while P < C:
+            P *= 2
+        Lp = _pad_identity(L, P)
+        inv = (1.0 / jnp.diagonal(Lp)).reshape(P, 1, 1)
+        return _merge_levels(Lp, inv, 1)[:C, :C]
+    levels = max(math.ceil(math.log2(C)) - 3, 0)
+    b = -(-C // 2 ** levels)
+    P = b * 2 ** levels
+    Lp = _pad_identity(L, P)
+    nb = P // b
+    x = Lp.reshape(nb, b, nb, b)
+    i = jnp.arange(nb)
+    base = jax.vmap(tril_inverse)(x[i, :, i, :])  # [nb, b, b] inverses of the base blocks
+    return _merge_levels(Lp, base, b)[:C, :C]
