@@ -243,10 +243,15 @@ def test_fit_reaches_sklearn_log_marginal_likelihood(x64, allow_key_reuse):
 
 
 def test_fit_multi_output_matches_independent_fits(x64):
-    """E outputs fitted in one vmapped call = each output fitted alone (both converged)."""
+    """E outputs fitted in one vmapped call = each output fitted alone (both converged).
+
+    Both outputs have an identifiable optimum. (Until session 8 the second output was
+    ``x1 x2``: its fit runs to a signal variance of ~300 with length-scales of 6-1e5, where
+    the constant mean is not identified -- the LML moves by < 1e-6 over a 1e-2 range of it
+    -- so whether the two runs agreed on the mean to 1e-3 depended on float rounding.)"""
     rng = np.random.default_rng(8)
     X = rng.uniform(-2, 2, (40, 3))
-    Y = np.stack([np.sin(2 * X[:, 0]), X[:, 1] * X[:, 2]], 1)
+    Y = np.stack([np.sin(2 * X[:, 0]), np.cos(1.5 * X[:, 1]) * np.sin(X[:, 2])], 1)
     Y = Y + 0.05 * rng.normal(size=Y.shape)
     params = gp.init_params(gp.SquaredExpARD.create(3), gp.ConstantMean.create(2), 2, noise=0.1)
     data = gp.data_from_arrays(X, Y, capacity=48)
