@@ -99,7 +99,7 @@ def pilco_penalty(params: GPParams, x_std, power=30.0, ls_ratio=100.0, snr=500.0
     return total
 
 
-def gamma_neg_log_prior(log_x, a, b):
+def _gamma_neg_log_prior(log_x, a, b):
     """``-sum log Gamma(x; shape a, rate b)`` over ``x = exp(log_x)``, up to a constant:
     ``sum((1 - a) log x + b x)``. The prior is on ``x`` itself (no Jacobian of the log)."""
     return jnp.sum((1.0 - a) * log_x + b * jnp.exp(log_x))
@@ -202,7 +202,7 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
                 val = val + _HINGE * sum(_hinge(ls, lo, hi)
                                          for ls, _ in p.kernel.stationary_parts())
             if config.lengthscale_prior is not None:
-                val = val + sum(gamma_neg_log_prior(ls, *config.lengthscale_prior)
+                val = val + sum(_gamma_neg_log_prior(ls, *config.lengthscale_prior)
                                 for ls, _ in p.kernel.stationary_parts())
             val = val / n
             return jnp.where(jnp.isfinite(val), val, jnp.asarray(1e10, val.dtype))

@@ -2,7 +2,8 @@
 
 Nocedal & Wright, *Numerical Optimization* (2nd ed.): Algorithm 7.4 (two-loop recursion,
 memory ``m``, initial scaling ``H0 = s^T y / y^T y``, eq. 7.20) with a backtracking
-Armijo line search (Algorithm 3.1, c1 = 1e-4, halving). ``optax.lbfgs`` gives the same
+Armijo line search (Algorithm 3.1, c1 = 1e-4, halving; ``max_backtracks`` halvings along
+the quasi-Newton direction, twice that along steepest descent). ``optax.lbfgs`` gives the same
 iterates with a zoom line search, but under the nested vmaps of ``gp.fit`` it traced and
 compiled several times slower; this one is a single ``while_loop`` over flat arrays.
 """
@@ -61,7 +62,8 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
     # (new direction, first trial step) or takes the next backtracking step of the
     # current one. Under ``vmap`` (restarts, outputs, replicates) every member of the
     # batch then pays for its own evaluations only, not for the longest line search in
-    # the batch at every iteration; each member's iterates are those of the nested form.
+    # the batch at every iteration. Each member's iterates are those of a nested line-search
+    # loop over its own evaluations (the batch only decides how many passes run).
     def body(c):
         x, f, g = c["x"], c["f"], c["g"]
         fresh = c["j"] == 0
