@@ -50,7 +50,6 @@ def _problem(seed, N=25, D=3, M=9):
 @pytest.mark.parametrize("kind", ["se", "matern"])
 def test_posterior_and_lml_match_rw_and_sklearn(x64, kind):
     X, Y, Xs = _problem(0)
-    D = X.shape[1]
     ls = np.array([[0.7, 1.3, 2.0], [1.1, 0.5, 0.9]])  # per output
     var = np.array([1.5, 0.8])
     noise = np.array([0.05, 0.02])
@@ -348,6 +347,25 @@ def test_lbfgs_vmapped_starts_follow_their_own_iterates_and_reach_the_minimum(x6
     assert len(set(np.asarray(steps).tolist())) > 1  # the starts really took different paths
 
 
+def test_lbfgs_stops_when_float32_rounding_stops_the_decrease():
+    """A start at its float32 optimum (f no longer changes by rounding, gradient norm still
+    above tol = 0) stops there, like L-BFGS-B's relative-reduction test, instead of
+    accepting rounding-level no-op steps until max_steps: under vmap such a member made
+    its whole batch of GP fits wait (bench/gp.py N=50 D=2 E=4: 0.09 -> 0.79 s in session 8)."""
+    from jaxmdrl.gp._lbfgs import lbfgs_minimise
+
+    c = jnp.array([0.3, -1.7, 2.2], jnp.float32)
+    w = jnp.array([1.0, 30.0, 1e3], jnp.float32)
+
+    def fun(x):  # ill-scaled quadratic on top of a constant of 1e3 (float32 ulp 6e-5)
+        return 1e3 + jnp.sum(w * (x - c) ** 2)
+
+    x, f, steps = jax.jit(lambda x0: lbfgs_minimise(fun, x0, 1000, 0.0))(jnp.zeros(3, jnp.float32))
+    assert float(f) == 1e3  # the float32 minimum value
+    np.testing.assert_allclose(x, c, atol=1e-2)  # within f's resolution: w (x - c)^2 < 6e-5
+    assert int(steps) < 100, int(steps)  # 1000 (max_steps) before the fix
+
+
 def test_gamma_lengthscale_prior_gives_the_map_estimate(x64):
     """FitConfig(lengthscale_prior=(a, b)) maximises LML + log Gamma(l; a, b): compared
     with scipy's L-BFGS-B on a NumPy float64 transcription (R&W eq. 5.8 + the prior), from
@@ -382,3 +400,19 @@ def test_gamma_lengthscale_prior_gives_the_map_estimate(x64):
                                                  gp.FitConfig(restarts=4, max_steps=300))
     ls_map, ls_ml = np.exp(theta[0]), float(np.exp(plain.kernel.log_lengthscale[0, 0]))
     assert abs(ls_map - (a - 1) / b) < abs(ls_ml - (a - 1) / b), (ls_map, ls_ml)
+
+
+@pytest.mark.x64
+def test_tril_inverse_matches_numpy_for_every_padding(x64):
+    """The blocked triangular inverse (padded to b 2^k, base blocks b <= 8) equals
+    ``np.linalg.inv`` in float64, for sizes that are powers of two, one off them, at the
+    base-block limit and in between (150 -> 160 = 5 x 32)."""
+    from jaxmdrl.gp._linalg import tril_inverse
+
+    rng = np.random.default_rng(3)
+    for C in (1, 2, 3, 7, 8, 9, 16, 17, 31, 150, 257):
+        A = rng.normal(size=(C, C))
+        L = np.linalg.cholesky(A @ A.T + C * np.eye(C))
+        ref = np.linalg.inv(L)
+        got = np.asarray(tril_inverse(jnp.asarray(L)))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max(), err_msg=str(C))

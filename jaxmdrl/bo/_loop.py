@@ -34,7 +34,11 @@ class BOConfig:
     IT&E's rule (None = off); ``hp_period``: refit hyper-parameters every so many trials
     once ``num_init`` trials are in (0 = never); ``fit``: the :class:`FitConfig` used;
     ``num_samples``, ``num_starts``, ``steps``, ``learning_rate``: the box optimiser;
-    ``output``: which GP output is the objective.
+    ``output``: which GP output is the objective; ``exclude_tried``: over
+    :class:`Candidates`, never propose a candidate already tried (a deterministic or
+    low-noise objective learns nothing from a repeat; with the IT&E settings and no stop
+    rule the argmax otherwise settles on the best trial so far and repeats it until the
+    budget is spent). Once every candidate has been tried, repeats are allowed again.
     """
 
     acquisition: object = static_field(default=UCB())
@@ -49,6 +53,7 @@ class BOConfig:
     steps: int = static_field(default=30)
     learning_rate: float = static_field(default=0.02)
     output: int = static_field(default=0)
+    exclude_tried: bool = static_field(default=False)
 
 
 @dataclass
@@ -56,7 +61,8 @@ class BOState:
     """``post``: GP posterior on the trials so far; ``params0``: the initial GP parameters
     (restarts of every refit are drawn around them); ``best_x [D]``, ``best_y []``,
     ``best_index []`` (candidate index, -1 in a box); ``num_trials []`` int32;
-    ``max_mean []``: largest posterior mean found (stopping rule); ``done []`` bool."""
+    ``max_mean []``: largest posterior mean found (stopping rule); ``done []`` bool;
+    ``tried [M]`` bool: candidates tried so far (``[0]`` in a box)."""
 
     post: GPPosterior
     params0: GPParams
@@ -66,6 +72,7 @@ class BOState:
     num_trials: jnp.ndarray
     max_mean: jnp.ndarray
     done: jnp.ndarray
+    tried: jnp.ndarray
 
 
 def bo_init(params: GPParams, space, config: BOConfig) -> BOState:
@@ -73,9 +80,11 @@ def bo_init(params: GPParams, space, config: BOConfig) -> BOState:
     dtype = space.lower.dtype if isinstance(space, Box) else space.points.dtype
     data = data_init(config.max_trials, space.dim, params.num_outputs, dtype)
     post = condition(params, data)
+    M = space.points.shape[0] if isinstance(space, Candidates) else 0
     return BOState(post, params, jnp.zeros(space.dim, dtype), jnp.asarray(-jnp.inf, dtype),
                    jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
-                   jnp.asarray(jnp.inf, dtype), jnp.asarray(config.max_trials <= 0))
+                   jnp.asarray(jnp.inf, dtype), jnp.asarray(config.max_trials <= 0),
+                   jnp.zeros(M, bool))
 
 
 def bo_ask(key, state: BOState, space, config: BOConfig):
@@ -86,8 +95,12 @@ def bo_ask(key, state: BOState, space, config: BOConfig):
     if isinstance(space, Candidates):
         logits = jnp.where(space.mask, 0.0, -jnp.inf)
         i_rand = jax.random.categorical(key_rand, logits)
-        i_acq, _, _ = argmax_candidates(state.post, config.acquisition, space, state.best_y, t,
-                                        config.output)
+        acq_space = space
+        if config.exclude_tried:
+            untried = space.mask & ~state.tried
+            acq_space = space.replace(mask=jnp.where(jnp.any(untried), untried, space.mask))
+        i_acq, _, _ = argmax_candidates(state.post, config.acquisition, acq_space,
+                                        state.best_y, t, config.output)
         idx = jnp.where(t < config.num_init, i_rand, i_acq).astype(jnp.int32)
         return space.points[idx], idx
     x_rand = space.lower + jax.random.uniform(key_rand, (space.dim,), space.lower.dtype) * (
@@ -134,10 +147,11 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
     E = state.post.params.num_outputs
     y = jnp.broadcast_to(jnp.asarray(y, state.best_y.dtype), (E,))
     x = jnp.asarray(x, state.best_x.dtype)
-    y_gp = y
+    y_gp, tried = y, state.tried
     if isinstance(space, Candidates):  # the GP models y - prior_mean
-        prior = space.prior_mean[jnp.clip(index, 0, space.points.shape[0] - 1)]
-        y_gp = y.at[config.output].add(-prior)
+        i = jnp.clip(index, 0, space.points.shape[0] - 1)
+        y_gp = y.at[config.output].add(-space.prior_mean[i])
+        tried = tried.at[i].set(tried[i] | (index >= 0))
     post = _append_or_refit(state.post, x, y_gp)
     t = state.num_trials + 1
     if config.hp_period > 0:
@@ -160,7 +174,8 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
         done = done | ((t >= max(config.num_init, 1)) & (best_y >= config.stop_ratio * max_mean))
     else:
         max_mean = state.max_mean
-    new = BOState(post, state.params0, best_x, best_y, best_index, t.astype(jnp.int32), max_mean, done)
+    new = BOState(post, state.params0, best_x, best_y, best_index, t.astype(jnp.int32),
+                  max_mean, done, tried)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), state, new)
 
 

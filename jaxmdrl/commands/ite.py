@@ -59,6 +59,9 @@ def add_arguments(p) -> None:
     p.add_argument("--stop-ratio", type=float, default=0.9)
     p.add_argument("--lengthscale", type=float, default=0.4)
     p.add_argument("--kappa", type=float, default=0.05)
+    p.add_argument("--no-repeat", action="store_true",
+                   help="never re-try a gait already tried (the original may repeat its "
+                        "best gait until the stop rule fires)")
     p.add_argument("--obs-noise", type=float, default=0.05,
                    help="relative sd of multiplicative noise on each measured distance "
                         "(what makes the seeds differ: the simulator is deterministic)")
@@ -92,6 +95,7 @@ def run(args) -> int:
     episode_s = float(meta.get("episode_s", 5.0))
     config = ite.ITEConfig(max_trials=args.max_trials, stop_ratio=args.stop_ratio,
                            lengthscale=args.lengthscale, kappa=args.kappa,
+                           exclude_tried=args.no_repeat,
                            obs_noise=args.obs_noise, episode_s=episode_s)
     cache = args.oracle_cache or (shipped_oracle_path() if args.map is None
                                   else os.path.splitext(path)[0] + ".oracle.npz")
@@ -131,6 +135,7 @@ def run(args) -> int:
                           "backend": backend, "max_trials": args.max_trials,
                           "stop_ratio": args.stop_ratio, "lengthscale": args.lengthscale,
                           "noise": config.noise, "kappa": args.kappa,
+                          "no_repeat": args.no_repeat,
                           "obs_noise": args.obs_noise, "episode_s": episode_s},
                "replicates": replicates, "all_accepted": ok_all,
                "oracle_s": t1 - t0, "adapt_s": t2 - t1}

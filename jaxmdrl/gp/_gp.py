@@ -233,7 +233,6 @@ def append(post: GPPosterior, x, y) -> GPPosterior:
     Equal to :func:`condition` on the enlarged data set. Dropped when the data set is full.
     """
     data = post.data
-    C = data.X.shape[0]
     n = data.count
     x = jnp.asarray(x, data.X.dtype)
     X, mask = _masked_inputs(data)

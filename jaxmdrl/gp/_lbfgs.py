@@ -3,7 +3,9 @@
 Nocedal & Wright, *Numerical Optimization* (2nd ed.): Algorithm 7.4 (two-loop recursion,
 memory ``m``, initial scaling ``H0 = s^T y / y^T y``, eq. 7.20) with a backtracking
 Armijo line search (Algorithm 3.1, c1 = 1e-4, halving; ``max_backtracks`` halvings along
-the quasi-Newton direction, twice that along steepest descent). ``optax.lbfgs`` gives the same
+the quasi-Newton direction, twice that along steepest descent) that also asks for a strict
+decrease, so a run ends where rounding stops f from decreasing (as L-BFGS-B's relative
+reduction test does). ``optax.lbfgs`` gives the same
 iterates with a zoom line search, but under the nested vmaps of ``gp.fit`` it traced and
 compiled several times slower; this one is a single ``while_loop`` over flat arrays.
 """
@@ -81,7 +83,11 @@ def lbfgs_minimise(fun, x0, max_steps: int, tol: float, memory: int = 10,
         t = jnp.where(fresh, t_new, 0.5 * c["t"])
         fn, gn = vg(x + t * d)
         j = c["j"] + 1
-        armijo = fn <= f + 1e-4 * t * gd
+        # strict decrease as well as Armijo: in float32 a step short enough leaves f (or x)
+        # unchanged, satisfies ``fn <= f + tiny`` by rounding, and would be "accepted" as a
+        # no-op on every iteration until max_steps (a converged member then cost its whole
+        # batch ~20 evaluations per iteration)
+        armijo = (fn <= f + 1e-4 * t * gd) & (fn < f)
         # steepest descent (first step, or after a failed quasi-Newton step) gets twice the
         # halvings: its unit-length first trial can sit ~1e4 too far out against the
         # bound hinges, and its failure ends the run

@@ -96,19 +96,17 @@ def tril_inverse(L):
     256), the base blocks inverted the same way from their diagonals.
     """
     C = L.shape[-1]
-    if C <= 8:
-        P = 1
-        while P < C:
-            P *= 2
-        Lp = _pad_identity(L, P)
-        inv = (1.0 / jnp.diagonal(Lp)).reshape(P, 1, 1)
-        return _merge_levels(Lp, inv, 1)[:C, :C]
-    levels = max(math.ceil(math.log2(C)) - 3, 0)
-    b = -(-C // 2 ** levels)
+    levels = math.ceil(math.log2(C)) if C > 1 else 0
+    if C > 8:
+        levels -= 3  # base blocks of 5-8 rows
+    b = -(-C // 2 ** levels)  # 1 when C <= 8: the base blocks are the diagonal entries
     P = b * 2 ** levels
     Lp = _pad_identity(L, P)
-    nb = P // b
-    x = Lp.reshape(nb, b, nb, b)
-    i = jnp.arange(nb)
-    base = jax.vmap(tril_inverse)(x[i, :, i, :])  # [nb, b, b] inverses of the base blocks
+    if b == 1:
+        base = (1.0 / jnp.diagonal(Lp)).reshape(P, 1, 1)
+    else:
+        nb = P // b
+        x = Lp.reshape(nb, b, nb, b)
+        i = jnp.arange(nb)
+        base = jax.vmap(tril_inverse)(x[i, :, i, :])  # [nb, b, b] inverses of the base blocks
     return _merge_levels(Lp, base, b)[:C, :C]

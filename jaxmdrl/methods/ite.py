@@ -46,7 +46,9 @@ class ITEConfig:
     noise variance (0.001); kappa: UCB weight of the posterior std (0.05); obs_noise:
     relative sd of multiplicative noise on each measured distance, ``y (1 + obs_noise
     N(0,1))`` (0 = the deterministic simulator; the replicates' seeds then only matter
-    through it); episode_s: length of one trial [s] (speeds = distance / episode_s).
+    through it); episode_s: length of one trial [s] (speeds = distance / episode_s);
+    exclude_tried: never re-try a gait (off, as in the original; see
+    :class:`jaxmdrl.bo.BOConfig`).
     """
 
     max_trials: int = static_field(default=20)
@@ -56,6 +58,7 @@ class ITEConfig:
     kappa: float = static_field(default=0.05)
     obs_noise: float = static_field(default=0.0)
     episode_s: float = static_field(default=5.0)
+    exclude_tried: bool = static_field(default=False)
 
 
 def _bo_setup(archive: MapElitesArchive, config: ITEConfig):
@@ -74,7 +77,8 @@ def _bo_setup(archive: MapElitesArchive, config: ITEConfig):
     space = bo.Candidates.create(archive.descriptors, filled)
     bo_config = bo.BOConfig(acquisition=bo.UCB(alpha=config.kappa),
                             max_trials=config.max_trials, num_init=0,
-                            stop_ratio=config.stop_ratio, hp_period=0)
+                            stop_ratio=config.stop_ratio, hp_period=0,
+                            exclude_tried=config.exclude_tried)
     return params, space, bo_config
 
 
