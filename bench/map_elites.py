@@ -20,7 +20,6 @@ from functools import partial
 from _common import Recorder, parser, time_compiled
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxmdrl import qd

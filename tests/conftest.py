@@ -5,6 +5,11 @@
   ``allow_key_reuse`` fixture.
 - The compilation cache (``~/.cache/jaxmdrl-jax``) lets MJX programs compiled by one
   test (or by an earlier run) be reused instead of shrinking what the tests check.
+- The suite runs on every core (pytest-xdist, ``-n auto`` in pyproject.toml, whole files
+  per worker so module-level caches are shared by a file's tests; measured on the 2-core
+  CI machine: a cold run 1,283 s -> 909 s). Each worker gets a compilation cache of its
+  own: concurrent readers of one cache are where tests/test_x64_subset.py saw its one
+  unexplained flake.
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
 - One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook
@@ -26,10 +31,13 @@ from threadpoolctl import threadpool_limits  # noqa: E402  (scikit-learn's depen
 threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this file
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
-os.makedirs(_CACHE, exist_ok=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+if os.environ.get("PYTEST_XDIST_WORKER"):  # one cache per pytest-xdist worker (see below)
+    _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
+if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x64_subset.py)
+    os.makedirs(_CACHE, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update("jax_debug_key_reuse", True)
 
 from jaxmdrl.utils import quiet_import_mjx  # noqa: E402

@@ -40,9 +40,11 @@ def matern52(A, B, l):
     return (1 + np.sqrt(5) * r + 5 / 3 * r * r) * np.exp(-np.sqrt(5) * r)
 
 
-def mboa_reference(desc, prior, mask, table, l=0.4, noise=1e-3, kappa=0.05, T=20, ratio=0.9):
+def mboa_reference(desc, prior, mask, table, l=0.4, noise=1e-3, kappa=0.05, T=20, ratio=0.9,
+                   exclude_tried=False):
     """M-BOA in NumPy float64 (Cully et al. 2015, Methods): GP on y - P(x), Matérn 5/2,
-    UCB argmax over the filled cells, stop at T or best >= ratio * max mean."""
+    UCB argmax over the filled cells (the untried ones with ``exclude_tried``), stop at T
+    or best >= ratio * max mean."""
     def posterior(idx, y):
         if not idx:
             return prior.copy(), np.ones(len(prior))
@@ -56,7 +58,10 @@ def mboa_reference(desc, prior, mask, table, l=0.4, noise=1e-3, kappa=0.05, T=20
     idx, y = [], []
     for _ in range(T):
         mu, var = posterior(idx, y)
-        ucb = np.where(mask, mu + kappa * np.sqrt(np.maximum(var, 0)), -np.inf)
+        allowed = mask.copy()
+        if exclude_tried:
+            allowed[idx] = False
+        ucb = np.where(allowed, mu + kappa * np.sqrt(np.maximum(var, 0)), -np.inf)
         i = int(np.argmax(ucb))
         idx.append(i)
         y.append(table[i])
@@ -69,13 +74,19 @@ def mboa_reference(desc, prior, mask, table, l=0.4, noise=1e-3, kappa=0.05, T=20
 _adapt = jax.jit(ite.adapt_table, static_argnums=(3,))  # one compile per dtype / config
 
 
+def _reference_inputs(archive):
+    """``(descriptors, prior, mask)`` of a map as NumPy arrays for :func:`mboa_reference`."""
+    mask = np.isfinite(np.asarray(archive.fitness))
+    prior = np.where(mask, np.asarray(archive.fitness), 0.0)
+    return np.asarray(archive.descriptors), prior, mask
+
+
 @pytest.mark.x64
 def test_mboa_matches_numpy_reference(x64):
     for seed in range(3):
         archive, table = synthetic_map(seed, dtype=jnp.float64)
-        mask = np.isfinite(np.asarray(archive.fitness))
-        prior = np.where(mask, np.asarray(archive.fitness), 0.0)
-        ref_idx, ref_y = mboa_reference(np.asarray(archive.descriptors), prior, mask, table)
+        desc, prior, mask = _reference_inputs(archive)
+        ref_idx, ref_y = mboa_reference(desc, prior, mask, table)
         _, tr = _adapt(jax.random.key(0), archive, jnp.asarray(table), ite.ITEConfig())
         n = int(tr["num_trials"])
         assert n == len(ref_idx) and n >= 2  # the first trial (best prior cell) never stops
@@ -84,6 +95,33 @@ def test_mboa_matches_numpy_reference(x64):
         assert ref_idx[0] == int(np.argmax(prior + np.where(mask, 0, -np.inf)))
         assert not np.asarray(tr["valid"])[n:].any()
         assert int(tr["chosen"]) == ref_idx[int(np.argmax(ref_y))]
+
+
+@pytest.mark.x64
+def test_no_repeat_option_matches_numpy_reference_and_never_repeats(x64):
+    """ITEConfig(exclude_tried=True) (``jaxmdrl ite --no-repeat``): the same trials as the
+    NumPy reference that masks tried cells out of the UCB argmax, all distinct; with the
+    paper's settings and no stop rule the argmax instead settles on one cell and repeats it
+    (8 and 5 of 15 trials on legs 0 and 1 of the 12M-evaluation hexapod map)."""
+    T, ratio = 12, 2.0  # a ratio of 2: the stop rule never fires, all T trials run
+    repeated = 0
+    for seed in range(3):
+        archive, table = synthetic_map(seed, dtype=jnp.float64)
+        desc, prior, mask = _reference_inputs(archive)
+        ref_idx, ref_y = mboa_reference(desc, prior, mask, table, T=T, ratio=ratio,
+                                        exclude_tried=True)
+        config = ite.ITEConfig(max_trials=T, stop_ratio=ratio, exclude_tried=True)
+        _, tr = _adapt(jax.random.key(0), archive, jnp.asarray(table), config)
+        assert int(tr["num_trials"]) == T == len(ref_idx)
+        np.testing.assert_array_equal(np.asarray(tr["index"]), ref_idx)
+        np.testing.assert_allclose(np.asarray(tr["y"]), ref_y)
+        assert len(set(ref_idx)) == T and mask[ref_idx].all()
+        plain, _ = mboa_reference(desc, prior, mask, table, T=T, ratio=ratio)
+        _, tr0 = _adapt(jax.random.key(0), archive, jnp.asarray(table),
+                        ite.ITEConfig(max_trials=T, stop_ratio=ratio))
+        np.testing.assert_array_equal(np.asarray(tr0["index"]), plain)
+        repeated += len(set(plain)) < T
+    assert repeated == 3  # the plain argmax repeats a cell on every one of these maps
 
 
 def test_host_loop_and_vmapped_replicates_equal_the_jitted_loop():
@@ -217,6 +255,8 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
     # elites sit in the cell of their own duty factors
     np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
                                   np.flatnonzero(filled))
+    assert cli_main(["map-elites", "--evals", "8", "--epsilon", "-0.1",
+                     "--out", str(tmp_path / "bad.npz")]) == 2  # one-line usage error
 
 
 def test_command_says_which_acceptance_condition_a_damage_misses():

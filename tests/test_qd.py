@@ -122,6 +122,94 @@ def test_insert_matches_sequential_reference_with_ties_invalid_and_nan():
     assert float(m["max_fitness"]) == ref_f[filled].max()
 
 
+def mole_grid_ref(arch_f, arch_d, cell, centre, f, d, eps):
+    """Cully et al. 2015's sequential replacement rule (``mole_grid``), one newcomer:
+    it enters an empty cell, or if it beats the elite by more than eps, or if it is within
+    eps of the elite and strictly closer to the cell centre."""
+    if not np.isfinite(arch_f[cell]):
+        return True
+    gain = f - arch_f[cell]
+    closer = np.linalg.norm(d - centre) < np.linalg.norm(arch_d[cell] - centre)
+    return bool(gain > eps or (abs(gain) <= eps and closer))
+
+
+def epsilon_batch_ref(arch_f, arch_d, cells, centres, f, d, ok, eps):
+    """The batch form: per cell, the elite and the batch's candidates within eps of their
+    best compete; the most central wins (ties: the elite, then the lowest index)."""
+    inserted = np.zeros(len(f), bool)
+    for c in set(cells[ok]):
+        members = np.flatnonzero(ok & (cells == c))
+        top = max(arch_f[c], f[members].max())
+        dist = lambda x: np.linalg.norm(x - centres[c])  # noqa: E731
+        winner, wd = None, np.inf
+        if np.isfinite(arch_f[c]) and arch_f[c] >= top - eps:
+            winner, wd = "elite", dist(arch_d[c])
+        for i in members:
+            if f[i] >= top - eps and dist(d[i]) < wd:
+                winner, wd = i, dist(d[i])
+        if winner != "elite":
+            inserted[winner] = True
+    return inserted
+
+
+@pytest.mark.x64
+def test_epsilon_insert_is_the_cully_mole_grid_rule():
+    """``epsilon``: one at a time it is the original's sequential rule exactly (every branch
+    taken: empty cell, gain > eps, within eps and more central, refused); in batches it is
+    the per-cell competition of the reference, with invalid and NaN candidates dropped."""
+    rng = np.random.default_rng(5)
+    eps = 0.05
+    dt = jnp.asarray(1.0).dtype
+    tess = qd.grid_tessellation((5, 5), -0.125, 1.125)  # centres 0, 0.25, ..., 1 (as IT&E)
+    centres = np.asarray(tess.centers(dt), np.float64)
+    cells_all = np.arange(tess.num_cells)
+    np.testing.assert_array_equal(np.asarray(tess.cell_centers(jnp.asarray(cells_all), dt)),
+                                  centres)
+    insert = jax.jit(lambda a, g, f, d, v: qd.archive_insert(a, g, f, d, v, epsilon=eps))
+    archive = qd.archive_init(tess, 2, dt)
+    ref_f, ref_d = np.full(25, -np.inf), np.zeros((25, 2))
+    branches = {"empty": 0, "gain": 0, "central": 0, "refused": 0}
+    for it in range(600):
+        d = rng.uniform(0, 1, 2).astype(dt).astype(np.float64)
+        f = float(np.asarray(rng.normal(0.02 * it / 100, 0.04), dt))
+        c = int(grid_index_ref(d[None], tess.shape, -0.125, 1.125)[0])
+        want = mole_grid_ref(ref_f, ref_d, c, centres[c], f, d, eps)
+        if want:
+            branch = ("empty" if not np.isfinite(ref_f[c]) else
+                      "gain" if f - ref_f[c] > eps else "central")
+            ref_f[c], ref_d[c] = f, d
+        else:
+            branch = "refused"
+        branches[branch] += 1
+        archive, ins = insert(archive, jnp.asarray(d[None]), jnp.asarray([f], dt),
+                              jnp.asarray(d[None]), jnp.asarray([True]))
+        assert bool(ins[0]) == want, (it, branch)
+    np.testing.assert_array_equal(np.asarray(archive.fitness), ref_f)
+    np.testing.assert_array_equal(np.asarray(archive.descriptors), ref_d)
+    assert min(branches.values()) >= 20, branches
+    # batches of 40 with invalid and non-finite candidates
+    for it in range(8):
+        b = 40
+        d = rng.uniform(0, 1, (b, 2))
+        f = rng.normal(0.1 * it, 0.05, b)
+        valid = rng.uniform(size=b) > 0.2
+        f[rng.integers(0, b, 3)] = np.nan
+        d = d.astype(dt).astype(np.float64)
+        f = f.astype(dt).astype(np.float64)
+        ok = valid & np.isfinite(f)
+        cells = grid_index_ref(d, tess.shape, -0.125, 1.125)
+        want = epsilon_batch_ref(ref_f, ref_d, cells, centres, f, d, ok, eps)
+        archive, ins = insert(archive, jnp.asarray(d), jnp.asarray(f), jnp.asarray(d),
+                              jnp.asarray(valid))
+        np.testing.assert_array_equal(np.asarray(ins), want)
+        ref_f[cells[want]], ref_d[cells[want]] = f[want], d[want]
+        np.testing.assert_array_equal(np.asarray(archive.fitness), ref_f)
+    # the CVT's centres are its centroids
+    cvt = qd.CVTTessellation(centroids=jnp.asarray(rng.uniform(0, 1, (7, 2)), dt))
+    np.testing.assert_array_equal(np.asarray(cvt.cell_centers(jnp.asarray([3, 0, 6]), dt)),
+                                  np.asarray(cvt.centroids)[[3, 0, 6]])
+
+
 # ---------------------------------------------------------------- variation
 
 def test_random_words_uniform_and_uncorrelated():

@@ -46,6 +46,10 @@ def add_arguments(p) -> None:
     p.add_argument("--iso-sigma", type=float, default=0.01)
     p.add_argument("--line-sigma", type=float, default=0.2)
     p.add_argument("--sigma", type=float, default=0.05, help="gaussian mutation sigma")
+    p.add_argument("--epsilon", type=float, default=None,
+                   help="replacement tolerance of Cully et al. 2015 (their hexapod map: 0.05 "
+                        "m): within it of a cell's best, the gait nearest the cell centre "
+                        "wins (default: strict improvement)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -90,6 +94,8 @@ def run(args) -> int:
     gpu = jax.devices()[0].platform != "cpu"
     batch = args.batch or (4096 if gpu else 256)
     check(batch >= 1, f"--batch must be >= 1, got {batch}")
+    check(args.epsilon is None or args.epsilon >= 0,
+          f"--epsilon must be >= 0 (metres of fitness), got {args.epsilon}")
     chunk = args.chunk or (20 if gpu else 4)
     spec = TASKS[args.task]
     evaluate, host, backend = hexapod_evaluator(args.task, args.backend, args.physics)
@@ -97,7 +103,8 @@ def run(args) -> int:
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
     config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
                                 iso_sigma=args.iso_sigma, line_sigma=args.line_sigma,
-                                sigma=args.sigma, qd_offset=spec["qd_offset"])
+                                sigma=args.sigma, qd_offset=spec["qd_offset"],
+                                epsilon=args.epsilon)
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,

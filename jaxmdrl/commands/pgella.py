@@ -125,14 +125,19 @@ def summarise(res, model: str) -> dict:
 
 
 def ci_experiment(key):
-    """A CI-sized run on the unicycle (20 robots x 2 trials, 20 + 21 iterations), shared by
-    tests and the notebook so the compilation cache serves both: (stacked results, summary)."""
+    """A CI-sized run on the unicycle (20 robots x 4 trials, 20 + 21 iterations), shared by
+    tests and the notebook so the compilation cache serves both: (stacked results, summary).
+
+    Four trials (80 robot pairs), not two: with two, the paired test at iteration 20 swung
+    between p = 0.0005 and 0.2 for the same key with the suite's thread settings
+    (OMP/OpenBLAS at one thread vs the default: float rounding), and up to 0.2 across keys;
+    with four it stayed below 0.003 on keys 0-3 under the suite's settings."""
     sample_tasks, rollout, theta0 = make_model("unicycle")
     from jaxmdrl.methods.pgella import make_experiment
 
     cfg = experiment_config(robots=20, more_iters=21, warm_iters=3)
     fn = jax.jit(jax.vmap(make_experiment(sample_tasks, rollout, theta0, cfg)))
-    res = jax.block_until_ready(fn(jax.random.split(key, 2)))
+    res = jax.block_until_ready(fn(jax.random.split(key, 4)))
     return res, summarise(res, "unicycle")
 
 

@@ -218,7 +218,7 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     e0, r0_held = _heldout_errors(sim, theta0, he_chunks)
     gap_before = float(np.sqrt(np.mean(e0)))
     # one-step residuals on all segments (localisation)
-    starts, ar, r1_tr = [], [], []
+    starts, ar = [], []
     for ch, dev in tr_chunks + he_chunks:
         r = np.asarray(sim.predict(theta0, dev)[2], float)
         msk = ch["mask"] > 0

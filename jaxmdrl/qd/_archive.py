@@ -53,8 +53,7 @@ class GridTessellation:
         shape = jnp.asarray(self.shape, jnp.int32)
         scaled = (descriptors - low) / (high - low) * jnp.asarray(self.shape, descriptors.dtype)
         q = jnp.clip(jnp.floor(scaled).astype(jnp.int32), 0, shape - 1)
-        strides = np.cumprod((1,) + tuple(self.shape[:0:-1]))[::-1].astype(np.int32)
-        return jnp.sum(q * jnp.asarray(strides), axis=-1)
+        return jnp.sum(q * jnp.asarray(self._strides()), axis=-1)
 
     def centers(self, dtype=jnp.float32) -> jax.Array:
         """Cell centres ``[C, E]`` (in cell-id order)."""
@@ -64,6 +63,17 @@ class GridTessellation:
         ]
         mesh = np.meshgrid(*axes, indexing="ij")
         return jnp.asarray(np.stack([m.ravel() for m in mesh], axis=-1), dtype)
+
+    def _strides(self) -> np.ndarray:
+        """Row-major strides of the cell id over ``shape``."""
+        return np.cumprod((1,) + tuple(self.shape[:0:-1]))[::-1].astype(np.int32)
+
+    def cell_centers(self, cells: jax.Array, dtype=jnp.float32) -> jax.Array:
+        """Centres ``[B, E]`` of the cells ``cells [B]`` (ids are unravelled, no table)."""
+        q = (cells[..., None] // jnp.asarray(self._strides())) % jnp.asarray(self.shape, jnp.int32)
+        low = jnp.asarray(self.low, dtype)
+        width = (jnp.asarray(self.high, dtype) - low) / jnp.asarray(self.shape, dtype)
+        return low + (q.astype(dtype) + 0.5) * width
 
 
 @dataclass
@@ -106,6 +116,10 @@ class CVTTessellation:
 
     def centers(self, dtype=jnp.float32) -> jax.Array:
         return self.centroids.astype(dtype)
+
+    def cell_centers(self, cells: jax.Array, dtype=jnp.float32) -> jax.Array:
+        """Centroids ``[B, E]`` of the cells ``cells [B]``."""
+        return self.centroids.astype(dtype)[cells]
 
 
 def grid_tessellation(shape, low, high) -> GridTessellation:
@@ -187,13 +201,24 @@ def archive_init(tessellation, genotype_dim: int, dtype=jnp.float32) -> MapElite
 
 
 def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax.Array,
-                   descriptors: jax.Array, valid: jax.Array | None = None):
+                   descriptors: jax.Array, valid: jax.Array | None = None,
+                   epsilon: float | None = None):
     """Insert a batch; returns ``(archive, inserted [B] bool)``.
 
     genotypes [B, D], fitness [B], descriptors [B, E], valid [B] bool (None = all).
-    A candidate enters cell ``c`` iff it is valid, its fitness and descriptors are
-    finite, it has the highest fitness among the batch's candidates for ``c`` (ties:
-    lowest batch index), and it beats the elite strictly (an empty cell holds -inf).
+    A candidate is eligible iff it is valid and its fitness and descriptors are finite.
+
+    ``epsilon=None`` (MAP-Elites, Mouret & Clune 2015): an eligible candidate enters cell
+    ``c`` iff it has the highest fitness among the batch's candidates for ``c`` (ties:
+    lowest batch index) and it beats the elite strictly (an empty cell holds -inf).
+
+    ``epsilon >= 0`` (the rule of Cully et al. 2015's hexapod map, ``mole_grid``: a
+    newcomer replaces the elite if it is better by more than epsilon, or within epsilon of
+    it and closer to the cell centre): among the elite and the batch's candidates for
+    ``c``, those within ``epsilon`` of the best fitness compete, and the one whose
+    descriptor lies closest to the cell centre wins (ties: the elite, then the lowest
+    batch index). With a batch of one this is exactly the sequential rule; fitness may
+    drift down by up to ``epsilon`` per replacement, as in the original.
     """
     c = archive.num_cells
     b = fitness.shape[0]
@@ -205,8 +230,23 @@ def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax
     # best of the batch per cell (out-of-range cell c is dropped by the scatter)
     best = jnp.full((c,), -jnp.inf, fitness.dtype).at[cell].max(fitness, mode="drop")
     elite = archive.fitness.at[cell].get(mode="fill", fill_value=jnp.inf)
-    candidate = ok & (fitness >= best.at[cell].get(mode="fill", fill_value=jnp.inf)) \
-        & (fitness > elite)
+    if epsilon is None:
+        candidate = ok & (fitness >= best.at[cell].get(mode="fill", fill_value=jnp.inf)) \
+            & (fitness > elite)
+    else:
+        eps = jnp.asarray(epsilon, fitness.dtype)
+        top = jnp.maximum(best, archive.fitness).at[cell].get(mode="fill", fill_value=jnp.inf)
+        inside = jnp.minimum(cell, c - 1)
+        dtype = archive.descriptors.dtype
+        centre = archive.tessellation.cell_centers(inside, dtype)
+        dist = jnp.linalg.norm(descriptors.astype(dtype) - centre, axis=-1)
+        elite_dist = jnp.linalg.norm(archive.descriptors[inside] - centre, axis=-1)
+        elite_competes = elite >= top - eps  # False for an empty cell (-inf)
+        competes = ok & (fitness >= top - eps)
+        nearest = jnp.full((c,), jnp.inf, dist.dtype).at[jnp.where(competes, cell, c)].min(
+            dist, mode="drop")
+        candidate = competes & (dist <= nearest.at[cell].get(mode="fill", fill_value=-1.0)) \
+            & (~elite_competes | (dist < elite_dist))
     # ties inside the batch: the lowest batch index wins (deterministic on every device)
     rank = jnp.arange(b, dtype=jnp.int32)
     first = jnp.full((c,), b, jnp.int32).at[jnp.where(candidate, cell, c)].min(rank, mode="drop")

@@ -34,7 +34,10 @@ class MapElitesConfig:
     batch_size: B candidates per iteration. low, high: genotype bounds (children are
     clipped). variation: ``"isoline"`` (iso+line-DD, iso_sigma / line_sigma) or
     ``"gaussian"`` (sigma). init_batches: number of uniform-random batches first.
-    qd_offset: added to every filled cell's fitness in the QD score.
+    qd_offset: added to every filled cell's fitness in the QD score. epsilon: None for
+    MAP-Elites' strict-improvement replacement, or the fitness tolerance of Cully et al.
+    2015's rule (within epsilon of the best, the most central descriptor wins; see
+    :func:`archive_insert`).
     """
 
     batch_size: int = static_field(default=1024)
@@ -46,6 +49,7 @@ class MapElitesConfig:
     sigma: float = static_field(default=0.05)
     init_batches: int = static_field(default=1)
     qd_offset: float = static_field(default=0.0)
+    epsilon: float | None = static_field(default=None)
 
     def validate(self) -> "MapElitesConfig":
         check(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
@@ -53,6 +57,8 @@ class MapElitesConfig:
               f"variation must be 'isoline' or 'gaussian', got {self.variation!r}")
         check(self.high > self.low, f"need high > low, got {self.low}, {self.high}")
         check(self.init_batches >= 1, "init_batches must be >= 1")
+        check(self.epsilon is None or self.epsilon >= 0,
+              f"epsilon must be None or >= 0, got {self.epsilon}")
         return self
 
 
@@ -100,7 +106,8 @@ def tell(state: MapElitesState, genotypes: jax.Array, fitness: jax.Array,
          descriptors: jax.Array, valid: jax.Array | None, config: MapElitesConfig):
     """Insert the evaluated batch; returns ``(state, metrics)`` where metrics holds
     coverage, qd_score, max_fitness (after insertion) and inserted (count)."""
-    archive, inserted = archive_insert(state.archive, genotypes, fitness, descriptors, valid)
+    archive, inserted = archive_insert(state.archive, genotypes, fitness, descriptors, valid,
+                                       config.epsilon)
     metrics = archive_metrics(archive, config.qd_offset)
     metrics["inserted"] = jnp.sum(inserted.astype(jnp.int32))
     new = MapElitesState(archive=archive, iteration=state.iteration + 1,
