@@ -220,8 +220,11 @@ def test_parallel_starts_find_better_policies_on_the_exact_model():
     # optimise_policy(starts=K): K independent CMA-ES runs side by side (vmapped), the
     # answer picked by fresh model rollouts among their means and best-seen candidates.
     # On the exact cart-pole model (prior "mi"), at the same budget per run, 4 starts give
-    # better policies than 1 (measured over these 8 keys: median model return 9.7 vs 7.8
-    # of ~32); the evaluation count reports the budget of all the starts
+    # better policies than 1: median model return (of ~32) over these 32 keys 10.6 vs 7.7
+    # (key 7 instead of 31: 11.2 vs 8.8). The evaluation count reports the budget of all
+    # the starts. 32 keys, not 8: on 8 the per-key spread (returns 3-20) leaves the median
+    # at the mercy of rounding; session 9's L-BFGS stopping change moved it from 9.7 vs 7.8
+    # to 9.8 vs 8.9
     task = CartPole(backend="analytic")
     medians = {}
     for K in (1, 4):
@@ -236,7 +239,7 @@ def test_parallel_starts_find_better_policies_on_the_exact_model():
                                    st2.policy_params[None])[0]
             return jnp.mean(ret), res.evals
 
-        ret, evals = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(31), 8))
+        ret, evals = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(31), 32))
         medians[K] = float(np.median(ret))
         # 38 generations of 16 (the run stops at the first generation past the budget)
         np.testing.assert_array_equal(np.asarray(evals), K * 608)
