@@ -2,8 +2,11 @@
 
     jaxmdrl pgella --robots 20 --trials 6 --model unicycle --json out.json
 
-Runs every robot of every trial in one compiled call (``jax.vmap`` over trial keys of
-:func:`jaxmdrl.methods.pgella.make_experiment`), writes the summary of ../shared/CONTRACTS.md
+Runs every robot of a trial in one compiled call (``jax.vmap`` over trial keys of
+:func:`jaxmdrl.methods.pgella.make_experiment`), ``--trials-per-call`` trials at a time
+(all of them on a GPU; one on a CPU, where the seed's experiment takes most of an hour:
+a progress bar moves per trial, ``--checkpoint`` keeps every finished trial and
+``--resume`` continues, bit for bit), writes the summary of ../shared/CONTRACTS.md
 and two figures next to the JSON (or in ``--fig-dir``): ``pgella_curves_<model>.png``
 (learning curves of PG and PG-ELLA, mean over robots x trials, band = min-max of the
 per-trial means) and
@@ -19,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmdrl.replicates import run_replicates
 from jaxmdrl.utils import (UsageError, check, device_description, save_npz_atomic,
                            write_json_atomic)
 
@@ -166,6 +170,11 @@ def add_arguments(parser) -> None:
       help="a revisited task is only re-encoded (no base-learner pass)")
     a("--npz", default=None,
       help="also save the per-robot curves, policies and bases of every trial to this .npz")
+    a("--trials-per-call", type=int, default=None,
+      help="trials vmapped in one compiled call (default: all on a GPU/TPU, 1 on a CPU)")
+    a("--checkpoint", default=None,
+      help=".npz written after every call with the finished trials (resume with --resume)")
+    a("--resume", action="store_true", help="continue from --checkpoint")
     a("--no-progress", action="store_true")
 
 
@@ -186,6 +195,9 @@ def _validate(args) -> None:
     check(args.step_size > 0 and args.perturbation > 0,
           "--step-size and --perturbation must be > 0")
     check(args.action_noise > 0, "--action-noise must be > 0 (the policy is Gaussian)")
+    check(args.trials_per_call is None or args.trials_per_call >= 1,
+          "--trials-per-call must be at least 1")
+    check(not args.resume or args.checkpoint, "--resume needs --checkpoint PATH")
 
 
 def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
@@ -237,6 +249,14 @@ def _save(fig, ax, path: str) -> str:
     plt.close(fig)
     return path
 
+def _config_dict(args) -> dict:
+    config = {k: getattr(args, k) for k in ("robots", "trials", "model", "pg_iters", "more_iters",
+                                            "k", "mu", "lam", "step_size", "perturbation",
+                                            "action_noise", "rollouts", "hessian")}
+    config["revisit_pass"] = not args.no_revisit_pass
+    return config
+
+
 def run(args) -> int:
     _validate(args)
     from jaxmdrl.methods.pgella import make_experiment
@@ -247,21 +267,24 @@ def run(args) -> int:
                             rollouts=args.rollouts, hessian=args.hessian,
                             revisit_pass=not args.no_revisit_pass)
     sample_tasks, rollout, theta0 = make_model(args.model)
-    fn = jax.jit(jax.vmap(make_experiment(sample_tasks, rollout, theta0, cfg)))
+    fn = jax.vmap(make_experiment(sample_tasks, rollout, theta0, cfg))
     keys = jax.random.split(jax.random.key(args.seed), args.trials)
+    per_call = args.trials_per_call or (1 if jax.default_backend() == "cpu" else args.trials)
     say = (lambda *a: None) if args.no_progress else (lambda *a: print(*a, flush=True))
     say(f"[pgella] {args.model}: {args.trials} trials x {args.robots} robots, "
-        f"{args.pg_iters} + {args.more_iters} FD iterations x {args.rollouts} rollouts; compiling ...")
-    t0 = time.perf_counter()
-    compiled = fn.lower(keys).compile()
-    compile_s = time.perf_counter() - t0
-    say(f"[pgella] compiled in {compile_s:.1f} s; running ...")
-    t0 = time.perf_counter()
-    res = jax.block_until_ready(compiled(keys))
-    run_s = time.perf_counter() - t0
+        f"{args.pg_iters} + {args.more_iters} FD iterations x {args.rollouts} rollouts, "
+        f"{per_call} trial(s) per call; compiling ...")
+    meta = dict(_config_dict(args), command=NAME, seed=args.seed)
+    run_ = run_replicates(fn, keys, per_call, checkpoint=args.checkpoint, resume=args.resume,
+                          meta=meta, progress=not args.no_progress, desc="[pgella] trials")
+    compile_s, run_s, res = run_.compile_s, run_.run_s, run_.out
+    if run_.interrupted:
+        say(f"[pgella] interrupted after {run_.done} of {args.trials} trials; they are in "
+            f"{args.checkpoint or '(no --checkpoint given)'}; continue with --resume")
+        return 3
     summary = summarise(res, args.model)
     summary.update(compile_s=compile_s, run_s=run_s, wall_s=compile_s + run_s)
-    say(f"[pgella] ran in {run_s:.1f} s")
+    say(f"[pgella] compiled in {compile_s:.1f} s, ran in {run_s:.1f} s")
     p = summary["p_values"]
     say(f"  PG   curve: start {summary['pg_curve'][0]:.4f}  end {summary['pg_curve'][-1]:.4f}")
     say(f"  ELLA curve: start {summary['pgella_curve'][0]:.4f}  end {summary['pgella_curve'][-1]:.4f}")
@@ -287,10 +310,7 @@ def run(args) -> int:
             s = summarise(one, args.model)
             per_trial.append({k: s[k] for k in ("pg_curve", "pgella_curve", "reconstruction_error",
                                                 "jumpstart_new_task", "revisits_mean")})
-        config = {k: getattr(args, k) for k in ("robots", "trials", "model", "pg_iters", "more_iters",
-                                                "k", "mu", "lam", "step_size", "perturbation",
-                                                "action_noise", "rollouts", "hessian")}
-        config["revisit_pass"] = not args.no_revisit_pass
+        config = dict(_config_dict(args), trials_per_call=per_call)
         write_json_atomic(args.json, {"command": NAME, "config": config,
                                       "device": device_description(), "seed": args.seed,
                                       "summary": summary, "figures": figs,

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import threading
 from typing import Callable
 
 import jax
@@ -23,6 +21,7 @@ from jaxmdrl.qd._archive import CVTTessellation, GridTessellation, MapElitesArch
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     tell)
 from jaxmdrl.parallel import batch_mesh, shard_batch
+from jaxmdrl.replicates import StopFlag
 from jaxmdrl.utils import UsageError, check, dataclass, load_npz, save_npz_atomic
 
 METRICS = ("coverage", "qd_score", "max_fitness", "inserted")
@@ -102,28 +101,6 @@ def load_archive(path: str):
                            iteration=jnp.asarray(arrays.get("iteration", 0), jnp.int32),
                            evals=jnp.asarray(arrays.get("evals", 0), jnp.int32))
     return state, meta, arrays
-
-
-class _StopFlag:
-    """Turns SIGTERM / SIGINT into a flag checked between chunks (main thread only)."""
-
-    def __init__(self):
-        self.stop = False
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        self.stop = True
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        return False
 
 
 def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfig,
@@ -213,7 +190,7 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     from tqdm.auto import tqdm
 
     interrupted = False
-    with _StopFlag() as flag, tqdm(total=iterations, initial=done, desc=desc,
+    with StopFlag() as flag, tqdm(total=iterations, initial=done, desc=desc,
                                    disable=not progress, unit="it") as bar:
         while done < iterations:
             if flag.stop:
