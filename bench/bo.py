@@ -85,30 +85,22 @@ def main():
                 float(statistics.median(reached)) if reached else None,
                 tol=TOL[problem], reached=f"{len(reached)}/{seeds}",
                 final_regret_median=statistics.median(finals))
-        vm = jax.jit(jax.vmap(lambda k: run(k)[0]))
+        # the replicates in one compiled call, vmapped and one after another (lax.map): on a
+        # CPU the vmapped hyper-parameter fits wait, at every L-BFGS pass, for the slowest
+        # of all replicates x restarts, so the sequential map can be the faster way there
         keys = jax.random.split(jax.random.key(7), seeds)
-        t0 = time.perf_counter()
-        block(vm(keys))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        block(vm(keys))
-        wall_vm = time.perf_counter() - t0
-        rec.row(f"{problem}-200evals-{args.acq}-x{seeds}-vmapped", "wall_s_per_run", "lower",
-                wall_vm / seeds, compile_s=max(first - wall_vm, 0.0),
-                peer="limbo (published, 2017)", peer_value=LIMBO[problem])
-        # the same replicates one after another in one compiled call: on a CPU the vmapped
-        # hyper-parameter fits wait, at every L-BFGS pass, for the slowest of all
-        # replicates x restarts, so a sequential map can be the faster way there
-        mapped = jax.jit(lambda ks: jax.lax.map(lambda k: run(k)[0], ks))
-        t0 = time.perf_counter()
-        block(mapped(keys))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        block(mapped(keys))
-        wall_map = time.perf_counter() - t0
-        rec.row(f"{problem}-200evals-{args.acq}-x{seeds}-lax.map", "wall_s_per_run", "lower",
-                wall_map / seeds, compile_s=max(first - wall_map, 0.0),
-                peer="limbo (published, 2017)", peer_value=LIMBO[problem])
+        many = {"vmapped": jax.jit(jax.vmap(lambda k: run(k)[0])),
+                "lax.map": jax.jit(lambda ks: jax.lax.map(lambda k: run(k)[0], ks))}
+        for how, fn in many.items():
+            t0 = time.perf_counter()
+            block(fn(keys))
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            block(fn(keys))
+            wall_many = time.perf_counter() - t0
+            rec.row(f"{problem}-200evals-{args.acq}-x{seeds}-{how}", "wall_s_per_run", "lower",
+                    wall_many / seeds, compile_s=max(first - wall_many, 0.0),
+                    peer="limbo (published, 2017)", peer_value=LIMBO[problem])
     rec.finish(args.json)
 
 
