@@ -16,7 +16,6 @@ per-trial means) and
 from __future__ import annotations
 
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -248,6 +247,7 @@ def _save(fig, ax, path: str) -> str:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
 
 def _config_dict(args) -> dict:
     config = {k: getattr(args, k) for k in ("robots", "trials", "model", "pg_iters", "more_iters",
