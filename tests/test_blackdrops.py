@@ -268,6 +268,7 @@ def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeyp
     class FakeRun:
         def __init__(self, config, key, replicates):
             self.config, self.first, self.compile_s = config, record(0), 1.5
+            self.episodes_done = 0
 
         def episodes(self):
             for e in range(1, self.config.episodes + 1):
@@ -294,3 +295,52 @@ def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeyp
     assert doc["summary"]["reward_per_episode_median"] == [0.0, 1.0, 2.0, 3.0]
     assert doc["replicates"][0]["episodes_to_solve"] == 3  # solved from learned episode 2
     assert doc["config"]["starts"] == 4
+
+
+def test_command_resumes_a_stopped_run_to_the_same_episodes(tmp_path, monkeypatch):
+    """A real (toy-sized) run stopped after its first learned episode and resumed from
+    ``--checkpoint`` ends with the JSON of a run never stopped (timings apart)."""
+    import argparse
+    import json
+
+    from jaxmdrl.commands import blackdrops as cmd
+
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    base = ["--backend", "analytic", "--episodes", "2", "--replicates", "2", "--max-evals", "100",
+            "--rollouts", "1", "--starts", "1"]
+
+    def run(name, *extra):
+        args = parser.parse_args(base + ["--json", str(tmp_path / name)] + list(extra))
+        return cmd.run(args)
+
+    assert run("fresh.json") == 0
+    ckpt = str(tmp_path / "ck.npz")
+    episodes = bd.ReplicatedRun.episodes
+
+    def stop_after_one(self):
+        for out in episodes(self):
+            yield out
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(bd.ReplicatedRun, "episodes", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        run("resumed.json", "--checkpoint", ckpt)
+    monkeypatch.setattr(bd.ReplicatedRun, "episodes", episodes)
+    assert json.loads((tmp_path / "resumed.json").read_text())["complete"] is False
+    assert run("resumed.json", "--checkpoint", ckpt, "--resume") == 0
+    fresh, resumed = (json.loads((tmp_path / n).read_text()) for n in ("fresh.json", "resumed.json"))
+    timing = ("compile_s", "wall_s_per_episode_median", "model_fit_s_per_episode",
+              "policy_opt_s_per_episode", "system_run_s_per_episode")
+    for doc in (fresh, resumed):
+        for k in timing:
+            doc["summary"].pop(k)
+    assert resumed["complete"] and resumed["summary"] == fresh["summary"]
+    assert resumed["replicates"] == fresh["replicates"]
+    # a checkpoint of other settings is refused before anything compiles
+    from jaxmdrl.utils import UsageError
+    with pytest.raises(UsageError, match=r"written with .*max_evals=100"):
+        parser_args = parser.parse_args(base[:-6] + ["--max-evals", "120", "--rollouts", "1",
+                                                     "--starts", "1", "--checkpoint", ckpt,
+                                                     "--resume"])
+        cmd.run(parser_args)

@@ -8,6 +8,7 @@ JSON of CONTRACTS.md and a plot of reward against interaction time (median, quar
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 NAME = "blackdrops"
@@ -53,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="mjx", choices=("mjx", "analytic"),
                         help="how the 'real' system is stepped (default MJX)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint", default=None,
+                        help=".npz written after every episode (state, key, records); "
+                             "continue a stopped run with --resume")
+    parser.add_argument("--resume", action="store_true", help="continue from --checkpoint")
     parser.add_argument("--json", default=None,
                         help="write the summary JSON here (rewritten after every episode, "
                              "\"complete\": false until the last)")
@@ -105,15 +110,44 @@ def run(args) -> int:
     import numpy as np
 
     from jaxmdrl.methods import blackdrops as bd
-    from jaxmdrl.utils import device_description, write_json_atomic
+    from jaxmdrl.utils import (check, device_description, load_npz, save_npz_atomic,
+                               write_json_atomic)
 
     config = build_config(args)
+    config_doc = {"system": args.system, "episodes": config.episodes,
+                  "replicates": args.replicates, "prior": args.prior,
+                  "phi0": list(config.phi0), "policy": args.policy,
+                  "policy_params": config.policy.num_params,
+                  "rollouts": config.rollouts, "max_evals": config.max_evals,
+                  "starts": config.starts, "popsize": config.cmaes_config.lam0,
+                  "uncertainty": config.uncertainty,
+                  "uh_treatment": config.uh_treatment, "backend": args.backend,
+                  "capacity": config.capacity}
+    # what a checkpoint must have been written with (checked before anything compiles)
+    settings = json.loads(json.dumps(dict(config_doc, seed=args.seed)))
+    check(not args.resume or args.checkpoint, "--resume needs --checkpoint PATH")
+    saved = None
+    if args.resume and os.path.exists(args.checkpoint):
+        saved = load_npz(args.checkpoint, required=("meta", "episodes_done", "timings"))
+        old = json.loads(str(saved["meta"]))
+        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        check(not diff, f"cannot resume {args.checkpoint!r}: it was written with "
+              + ", ".join(f"{k}={old.get(k)!r}" for k in diff) + " but this run has "
+              + ", ".join(f"{k}={settings.get(k)!r}" for k in diff)
+              + "; rerun with the same settings or drop --resume")
     driver = bd.ReplicatedRun(config, jax.random.key(args.seed), args.replicates)
     r0 = np.asarray(driver.first.reward)
     print(f"[blackdrops] {config.task.ASSET} prior={config.prior} R={args.replicates} "
           f"D={config.policy.num_params} capacity={config.capacity} | random episode: reward "
           f"median {np.median(r0):.2f} | compile {driver.compile_s:.1f} s", flush=True)
     recs, timings = [driver.first], []
+
+    def save_checkpoint():
+        if args.checkpoint:
+            records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+            save_npz_atomic(args.checkpoint, meta=np.asarray(json.dumps(settings)),
+                            timings=np.asarray(json.dumps(timings)), **driver.snapshot(),
+                            **{f"record{i}": a for i, a in enumerate(jax.tree.leaves(records))})
 
     def document(complete: bool) -> dict:
         records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
@@ -123,18 +157,18 @@ def run(args) -> int:
                 # False while episodes remain: the file is rewritten after every episode,
                 # so a run that is stopped keeps the episodes it finished
                 "complete": complete,
-                "config": {"system": args.system, "episodes": config.episodes,
-                           "replicates": args.replicates, "prior": args.prior,
-                           "phi0": list(config.phi0), "policy": args.policy,
-                           "policy_params": config.policy.num_params,
-                           "rollouts": config.rollouts, "max_evals": config.max_evals,
-                           "starts": config.starts, "popsize": config.cmaes_config.lam0,
-                           "uncertainty": config.uncertainty,
-                           "uh_treatment": config.uh_treatment, "backend": args.backend,
-                           "capacity": config.capacity},
-                **out}
+                "config": config_doc, **out}
 
-    for i, out in enumerate(driver.episodes(), start=1):
+    if saved is not None:
+        driver.restore(saved)
+        leaves, treedef = jax.tree.flatten(driver.first)
+        stacked = jax.tree.unflatten(treedef, [saved[f"record{i}"] for i in range(len(leaves))])
+        recs = [jax.tree.map(lambda a: a[:, e], stacked) for e in range(driver.episodes_done + 1)]
+        timings = json.loads(str(saved["timings"]))
+        print(f"[blackdrops] resumed from {args.checkpoint}: {driver.episodes_done} learned "
+              f"episode(s) done", flush=True)
+
+    for i, out in enumerate(driver.episodes(), start=driver.episodes_done + 1):
         rec = out["record"]
         recs.append(rec)
         timings.append({k: out[k] for k in ("fit_s", "opt_s", "run_s")})
@@ -147,6 +181,7 @@ def run(args) -> int:
         if config.prior in ("fixed", "gpmi", "mi"):
             line += "  phi " + " ".join(f"{v:.3f}" for v in np.median(np.asarray(rec.phi), 0))
         print(line, flush=True)
+        save_checkpoint()
         if args.json and i < config.episodes:
             write_json_atomic(args.json, document(complete=False))
     doc = document(complete=True)

@@ -596,6 +596,7 @@ class ReplicatedRun:
         jax.block_until_ready(self.state)
         self.init_s = time.perf_counter() - t0
         self.first = rec
+        self.episodes_done = 0  # learned episodes run (or restored from a checkpoint)
         fit_v = jax.jit(jax.vmap(lambda k, s: fit_model(k, config, s)))
         run_v = jax.jit(jax.vmap(lambda k, s: run_on_system(k, config, s)))
         k = jax.random.split(jax.random.key(0), replicates)
@@ -630,10 +631,36 @@ class ReplicatedRun:
             self.compile_s += time.perf_counter() - t0
         return self._phases[rows]
 
+    def snapshot(self) -> dict:
+        """What the next episodes depend on, as NumPy arrays for a checkpoint: the carried
+        key, every leaf of the replicates' state and the learned episodes done."""
+        import numpy as np
+
+        out = {f"state{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(self.state))}
+        out["key"] = np.asarray(jax.random.key_data(self._key))
+        out["episodes_done"] = np.asarray(self.episodes_done)
+        return out
+
+    def restore(self, arrays: dict) -> None:
+        """Continue from a :meth:`snapshot` of a driver built with the same config, key and
+        replicates: :meth:`episodes` then yields the episodes after the saved ones, the
+        same arrays as a run that was never stopped."""
+        leaves, treedef = jax.tree.flatten(self.state)
+        for i, a in enumerate(leaves):
+            got = arrays.get(f"state{i}")
+            check(got is not None and got.shape == a.shape,
+                  "the checkpoint's Black-DROPS state does not fit this run's settings "
+                  f"(leaf {i}); rerun with the settings it was written with")
+        self.state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"state{i}"], a.dtype)
+                                                  for i, a in enumerate(leaves)])
+        self._key = jax.random.wrap_key_data(jnp.asarray(arrays["key"]),
+                                             impl=jax.random.key_impl(self._key))
+        self.episodes_done = int(arrays["episodes_done"])
+
     def episodes(self):
         import time
 
-        for episode in range(1, self.config.episodes + 1):
+        for episode in range(self.episodes_done + 1, self.config.episodes + 1):
             fit, opt = self._compile_phases(episode)
             self._key, kf, ko, kr = jax.random.split(self._key, 4)
             kf, ko, kr = (jax.random.split(k, self.R) for k in (kf, ko, kr))
@@ -648,6 +675,7 @@ class ReplicatedRun:
             jax.block_until_ready(ep)
             t3 = time.perf_counter()
             self.state = state
+            self.episodes_done = episode
             rec = jax.vmap(lambda s, e, mr, ev, l: _record(self.config, s, e, mr, ev, l))(
                 state, ep, res.best_f, res.evals, lml)
             yield {"record": rec, "fit_s": t1 - t0, "opt_s": t2 - t1, "run_s": t3 - t2}
