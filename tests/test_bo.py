@@ -122,6 +122,51 @@ def test_bo_step_compiles_once():
 
 
 # --------------------------------------------------------------------------- convergence
+def test_vmapped_refit_equals_each_replicate_refitted_alone():
+    """bo_tell's hyper-parameter refit under vmap (replicates one after another on a CPU,
+    see bo._loop._refit) gives each replicate the fit it gets alone: with replicate
+    states batched, and with one state refitted from a batch of keys (the unbatched
+    state broadcast)."""
+    dim = 2
+    space = bo.Box(jnp.zeros(dim), jnp.ones(dim))
+    params = gp.init_params(gp.Matern52ARD.create(dim, lengthscale=0.3), gp.DataMean(), 1,
+                            noise=1e-4)
+    config = bo.BOConfig(max_trials=20, num_init=8, hp_period=0,
+                         fit=gp.FitConfig(restarts=2, max_steps=30,
+                                          lengthscale_bounds=(1e-2, 1e2)))
+    refit_config = config.replace(hp_period=1)
+
+    def prepare(key):  # eight random trials, no refit yet
+        state, _ = bo.bo_run(key, params, bo.branin, space, config, num_steps=8)
+        return state
+
+    states = jax.vmap(prepare)(jax.random.split(jax.random.key(5), 3))
+    x = jnp.array([0.3, 0.6])
+    y = bo.branin(x)
+    def keys():  # the same three keys, as fresh arrays for every use (key-reuse checker)
+        return jax.random.split(jax.random.key(6), 3)
+
+    def tell(k, s):
+        return bo.bo_tell(k, s, x, y, space, refit_config, refit=jnp.asarray(True)).post.params
+
+    def leaves(p):
+        return [np.asarray(a) for a in jax.tree.leaves(p)]
+
+    batched = jax.jit(jax.vmap(tell))(keys(), states)
+    alone = jax.jit(tell)
+    for r in range(3):
+        one = alone(keys()[r], jax.tree.map(lambda a: a[r], states))
+        for a, b in zip(leaves(batched), leaves(one)):
+            np.testing.assert_allclose(a[r], b, rtol=1e-5, atol=1e-6)
+    first = jax.tree.map(lambda a: a[0], states)
+    from_keys = jax.jit(jax.vmap(tell, in_axes=(0, None)))(keys(), first)
+    for r in range(3):
+        for a, b in zip(leaves(from_keys), leaves(alone(keys()[r], first))):
+            np.testing.assert_allclose(a[r], b, rtol=1e-5, atol=1e-6)
+    # the refit moved the parameters (the data are Branin's, not the initial guess's)
+    assert not np.allclose(leaves(batched)[0][0], leaves(params)[0])
+
+
 SEEDS = 10
 
 

@@ -17,6 +17,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from jaxmdrl.bo._acquisition import UCB
 from jaxmdrl.bo._optimize import Box, Candidates, argmax_box, argmax_candidates
@@ -132,6 +133,38 @@ def _append_or_refit(post: GPPosterior, x, y) -> GPPosterior:
     return jax.lax.cond(ok, lambda: new, lambda: condition(post.params, new.data, post.jitter))
 
 
+def _refit(key, params0: GPParams, post: GPPosterior, config: FitConfig) -> GPPosterior:
+    """Refit the hyper-parameters (restarts around ``params0``, warm start at the current
+    ones) and condition on the same data.
+
+    Under ``vmap`` on a CPU the replicates are fitted one after another (``lax.map``): a
+    vmapped L-BFGS runs every replicate x restart until the slowest one is done, and on a
+    CPU, where the batch runs no faster than its members, the others' masked passes are pure
+    cost (BO on Hartmann-6, 10 seeds, 150 trials refitted every 5: 44 s vmapped against
+    27 s one after another). Other platforms keep the vmapped fit."""
+    impl = jax.random.key_impl(key)
+
+    def one(key_data, params0, post):
+        params, _ = fit(jax.random.wrap_key_data(key_data, impl=impl), params0, post.data,
+                        config, post.jitter, warm=post.params)
+        return condition(params, post.data, post.jitter)
+
+    sequential = custom_vmap(one)
+
+    @sequential.def_vmap
+    def _rule(axis_size, in_batched, key_data, params0, post):
+        args = jax.tree.map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)),
+            (key_data, params0, post), tuple(in_batched))
+        if jax.default_backend() == "cpu":
+            out = jax.lax.map(lambda a: sequential(*a), args)
+        else:
+            out = jax.vmap(one)(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return sequential(jax.random.key_data(key), params0, post)
+
+
 def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
             refit=None) -> BOState:
     """Record trial ``x [D]`` -> ``y [E]`` (or scalar; the measured value, including any
@@ -158,11 +191,8 @@ def bo_tell(key, state: BOState, x, y, space, config: BOConfig, index=-1,
         if refit is None:
             refit = (t >= config.num_init) & ((t - config.num_init) % config.hp_period == 0)
 
-        def do_fit(p):
-            params, _ = fit(key_fit, state.params0, p.data, config.fit, p.jitter, warm=p.params)
-            return condition(params, p.data, p.jitter)
-
-        post = jax.lax.cond(refit, do_fit, lambda p: p, post)
+        post = jax.lax.cond(refit, lambda p: _refit(key_fit, state.params0, p, config.fit),
+                            lambda p: p, post)
     yo = y[config.output]
     better = yo > state.best_y
     best_x = jnp.where(better, x, state.best_x)
