@@ -121,6 +121,42 @@ def test_lml_gradient_matches_autodiff_through_cholesky(x64):
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
 
 
+@pytest.mark.parametrize("dim", [1, 3])
+def test_matern_lml_and_gradient_under_jit_match_float64(dim):
+    """float32, jit of value-and-gradient, data as a closed-over constant and as an
+    argument: the Matérn 5/2 log likelihood and its gradient match a NumPy float64
+    transcription (central differences). Without the barrier on r2 in Matern52ARD, XLA
+    computed k(x, x) = 1.002 s2 here (1-D) and a length-scale gradient of -1,728 vs 0.72."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, (25, dim))
+    y = np.sin(2 * X[:, 0]) + 0.3 * X.sum(1) + 0.1 * rng.normal(size=25)
+    jitter = 1e-6
+    theta0 = np.array([0.0] * dim + [0.0, np.log(0.1)])  # log l_d, log s2, log noise
+
+    def np_lml(theta):
+        K = np_matern52(X, X, np.exp(theta[:dim]), np.exp(theta[dim]))
+        return rw_alg21(K, y, K[:1], K[:1, :1], np.exp(theta[dim + 1]) + jitter)[2]
+
+    h = 1e-5
+    ref_grad = np.array([(np_lml(theta0 + h * e) - np_lml(theta0 - h * e)) / (2 * h)
+                         for e in np.eye(dim + 2)])
+    params = gp.init_params(gp.Matern52ARD.create(dim, lengthscale=1.0), gp.ZeroMean(), 1,
+                            noise=0.1)
+    data = gp.data_from_arrays(jnp.asarray(X, jnp.float32), jnp.asarray(y[:, None], jnp.float32))
+
+    def lml(p, d):
+        return gp.log_marginal_likelihood(p, d, jitter).sum()
+
+    def flat(g):
+        return np.concatenate([np.ravel(g.kernel.log_lengthscale), np.ravel(g.kernel.log_variance),
+                               np.ravel(g.log_noise)])
+
+    for value, grad in (jax.jit(lambda p: jax.value_and_grad(lml)(p, data))(params),
+                        jax.jit(jax.value_and_grad(lml))(params, data)):
+        np.testing.assert_allclose(float(value), np_lml(theta0), rtol=2e-6)
+        np.testing.assert_allclose(flat(grad), ref_grad, rtol=2e-3, atol=2e-3)
+
+
 # --------------------------------------------------------------------------- data set
 def test_padding_never_changes_predictions():
     X, Y, Xs = _problem(3)

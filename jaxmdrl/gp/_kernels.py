@@ -13,6 +13,7 @@ per input dimension (ARD, R&W eq. 5.2).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxmdrl.utils import dataclass, full_precision
@@ -93,7 +94,13 @@ class Matern52ARD(Kernel):
         return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
 
     def __call__(self, X1, X2):
-        r2 = _scaled_sqdist(self.log_lengthscale, X1, X2)
+        # The barrier makes every use below read the same r2. Without it XLA may recompute
+        # r2 inside each fusion that needs it, and the cancelling |a|^2 + |b|^2 - 2 a.b
+        # then comes out 0 in one fusion and ~1e-7 in another (seen on a CPU, under jit of
+        # a gradient): the polynomial saw r ~ 1e-3 where exp(-sqrt5 r) saw r = 0, so
+        # k(x, x) was 1.002 s2 and the length-scale gradient of the log likelihood -1,728
+        # instead of 0.72, and a fit stopped where it started.
+        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
         # double-where: r = sqrt(r2) has an infinite derivative at 0, k(r) does not.
         pos = r2 > 0
         r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
