@@ -297,50 +297,95 @@ def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeyp
     assert doc["config"]["starts"] == 4
 
 
-def test_command_resumes_a_stopped_run_to_the_same_episodes(tmp_path, monkeypatch):
-    """A real (toy-sized) run stopped after its first learned episode and resumed from
-    ``--checkpoint`` ends with the JSON of a run never stopped (timings apart)."""
+def test_driver_restored_from_a_snapshot_runs_the_episodes_of_one_never_stopped():
+    """ReplicatedRun.snapshot after learned episode 1, restored into a new driver (same
+    config, key and replicates): its episode 2 is bit for bit the first driver's."""
     import argparse
-    import json
 
     from jaxmdrl.commands import blackdrops as cmd
 
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)
-    base = ["--backend", "analytic", "--episodes", "2", "--replicates", "2", "--max-evals", "100",
-            "--rollouts", "1", "--starts", "1"]
+    config = cmd.build_config(parser.parse_args(
+        ["--backend", "analytic", "--episodes", "2", "--replicates", "2", "--max-evals", "100",
+         "--rollouts", "1", "--starts", "1"]))
+    first = bd.ReplicatedRun(config, jax.random.key(3), 2)
+    episodes = first.episodes()
+    next(episodes)
+    snap = first.snapshot()
+    second_ep = next(episodes)
+    again = bd.ReplicatedRun(config, jax.random.key(3), 2)
+    again.restore(snap)
+    rest = list(again.episodes())
+    assert len(rest) == 1 and again.episodes_done == 2
+    for a, b in zip(jax.tree.leaves(rest[0]["record"]), jax.tree.leaves(second_ep["record"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(again.state), jax.tree.leaves(first.state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(np.max(np.asarray(second_ep["record"].evals))) > 0  # it did optimise
 
-    def run(name, *extra):
-        args = parser.parse_args(base + ["--json", str(tmp_path / name)] + list(extra))
-        return cmd.run(args)
 
-    assert run("fresh.json") == 0
-    ckpt = str(tmp_path / "ck.npz")
-    episodes = bd.ReplicatedRun.episodes
+def test_command_checkpoint_resumes_after_the_last_saved_episode(tmp_path, monkeypatch):
+    """--checkpoint / --resume in the command (a driver with made-up records): a run
+    stopped in its second learned episode resumes from the first, ends with every episode
+    in the JSON, and a checkpoint of other settings is refused before anything runs."""
+    import argparse
+    import json
 
-    def stop_after_one(self):
-        for out in episodes(self):
-            yield out
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(bd.ReplicatedRun, "episodes", stop_after_one)
-    with pytest.raises(KeyboardInterrupt):
-        run("resumed.json", "--checkpoint", ckpt)
-    monkeypatch.setattr(bd.ReplicatedRun, "episodes", episodes)
-    assert json.loads((tmp_path / "resumed.json").read_text())["complete"] is False
-    assert run("resumed.json", "--checkpoint", ckpt, "--resume") == 0
-    fresh, resumed = (json.loads((tmp_path / n).read_text()) for n in ("fresh.json", "resumed.json"))
-    timing = ("compile_s", "wall_s_per_episode_median", "model_fit_s_per_episode",
-              "policy_opt_s_per_episode", "system_run_s_per_episode")
-    for doc in (fresh, resumed):
-        for k in timing:
-            doc["summary"].pop(k)
-    assert resumed["complete"] and resumed["summary"] == fresh["summary"]
-    assert resumed["replicates"] == fresh["replicates"]
-    # a checkpoint of other settings is refused before anything compiles
+    from jaxmdrl.commands import blackdrops as cmd
     from jaxmdrl.utils import UsageError
-    with pytest.raises(UsageError, match=r"written with .*max_evals=100"):
-        parser_args = parser.parse_args(base[:-6] + ["--max-evals", "120", "--rollouts", "1",
-                                                     "--starts", "1", "--checkpoint", ckpt,
-                                                     "--resume"])
-        cmd.run(parser_args)
+
+    R, built = 2, []
+
+    def record(episode):
+        return bd.EpisodeRecord(
+            reward=np.full(R, float(episode)), rewards=np.zeros((R, 40)),
+            solved=np.zeros(R, bool), interaction_s=np.full(R, 4.0 * (episode + 1)),
+            model_reward=np.zeros(R), evals=np.full(R, 10 * episode),
+            phi=np.tile(np.asarray(CartPole.PHI_TRUE), (R, 1)), lml=np.zeros(R))
+
+    class FakeRun:
+        stop_after = None
+
+        def __init__(self, config, key, replicates):
+            self.config, self.first, self.compile_s = config, record(0), 1.5
+            self.episodes_done, self.state = 0, np.zeros(3)
+            built.append(self)
+
+        def snapshot(self):
+            return {"state0": self.state.copy(), "key": np.zeros(2, np.uint32),
+                    "episodes_done": np.asarray(self.episodes_done)}
+
+        def restore(self, arrays):
+            self.state, self.episodes_done = arrays["state0"], int(arrays["episodes_done"])
+
+        def episodes(self):
+            for e in range(self.episodes_done + 1, self.config.episodes + 1):
+                if self.stop_after is not None and e > self.stop_after:
+                    raise KeyboardInterrupt
+                self.state = self.state + e
+                self.episodes_done = e
+                yield {"record": record(e), "fit_s": 0.1, "opt_s": 0.2, "run_s": 0.3}
+
+    monkeypatch.setattr(bd, "ReplicatedRun", FakeRun)
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    ckpt, path = str(tmp_path / "ck.npz"), tmp_path / "bd.json"
+    base = ["--backend", "analytic", "--episodes", "3", "--replicates", str(R), "--json",
+            str(path), "--checkpoint", ckpt]
+    FakeRun.stop_after = 1
+    with pytest.raises(KeyboardInterrupt):
+        cmd.run(parser.parse_args(base))
+    FakeRun.stop_after = None
+    assert cmd.run(parser.parse_args(base + ["--resume"])) == 0
+    resumed = built[-1]
+    np.testing.assert_array_equal(resumed.state, [6.0, 6.0, 6.0])  # 1 (saved) + 2 + 3
+    doc = json.loads(path.read_text())
+    assert doc["complete"] is True
+    assert doc["summary"]["reward_per_episode_median"] == [0.0, 1.0, 2.0, 3.0]
+    assert doc["replicates"][0]["evals_per_episode"] == [0, 10, 20, 30]
+    assert len(doc["summary"]["model_fit_s_per_episode"]) == 3
+    n = len(built)
+    with pytest.raises(UsageError, match=r"written with max_evals=.* but this run has max_evals=123"):
+        cmd.run(parser.parse_args(base + ["--resume", "--max-evals", "123"]))
+    assert len(built) == n  # refused before a driver was built
