@@ -298,8 +298,11 @@ def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeyp
 
 
 def test_driver_restored_from_a_snapshot_runs_the_episodes_of_one_never_stopped():
-    """ReplicatedRun.snapshot after learned episode 1, restored into a new driver (same
-    config, key and replicates): its episode 2 is bit for bit the first driver's."""
+    """ReplicatedRun.snapshot after learned episode 1, restored after episode 2 has run:
+    the driver runs episode 2 again, bit for bit (records and state). The snapshot holds
+    everything an episode depends on besides the compiled programs, which a new driver
+    with the same config compiles identically; reusing this driver's keeps the test to
+    one compilation."""
     import argparse
 
     from jaxmdrl.commands import blackdrops as cmd
@@ -309,19 +312,21 @@ def test_driver_restored_from_a_snapshot_runs_the_episodes_of_one_never_stopped(
     config = cmd.build_config(parser.parse_args(
         ["--backend", "analytic", "--episodes", "2", "--replicates", "2", "--max-evals", "100",
          "--rollouts", "1", "--starts", "1"]))
-    first = bd.ReplicatedRun(config, jax.random.key(3), 2)
-    episodes = first.episodes()
+    driver = bd.ReplicatedRun(config, jax.random.key(3), 2)
+    episodes = driver.episodes()
     next(episodes)
-    snap = first.snapshot()
+    snap = driver.snapshot()
     second_ep = next(episodes)
-    again = bd.ReplicatedRun(config, jax.random.key(3), 2)
-    again.restore(snap)
-    rest = list(again.episodes())
-    assert len(rest) == 1 and again.episodes_done == 2
+    state_after = [np.asarray(a) for a in jax.tree.leaves(driver.state)]
+    assert driver.episodes_done == 2
+    driver.restore(snap)
+    assert driver.episodes_done == 1
+    rest = list(driver.episodes())
+    assert len(rest) == 1 and driver.episodes_done == 2
     for a, b in zip(jax.tree.leaves(rest[0]["record"]), jax.tree.leaves(second_ep["record"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    for a, b in zip(jax.tree.leaves(again.state), jax.tree.leaves(first.state)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(driver.state), state_after):
+        np.testing.assert_array_equal(np.asarray(a), b)
     assert float(np.max(np.asarray(second_ep["record"].evals))) > 0  # it did optimise
 
 

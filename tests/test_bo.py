@@ -158,7 +158,7 @@ def test_vmapped_refit_equals_each_replicate_refitted_alone():
         one = alone(keys()[r], jax.tree.map(lambda a: a[r], states))
         for a, b in zip(leaves(batched), leaves(one)):
             np.testing.assert_allclose(a[r], b, rtol=1e-5, atol=1e-6)
-    first = jax.tree.map(lambda a: a[0], states)
+    first = jax.tree.map(lambda a: a[0], states)   # one state, a batch of keys: broadcast
     from_keys = jax.jit(jax.vmap(tell, in_axes=(0, None)))(keys(), first)
     for r in range(3):
         for a, b in zip(leaves(from_keys), leaves(alone(keys()[r], first))):
