@@ -45,25 +45,12 @@ from jaxmdrl.utils import quiet_import_mjx  # noqa: E402
 quiet_import_mjx()
 
 
-# The longest files first (cold 2-core CI run of 2026-12-19, seconds: notebooks ~400,
-# blackdrops ~300, hexapod discrepancy ~200, x64 re-run ~110, ...). pytest-xdist hands
-# whole files to the workers in collection order; in alphabetical order the notebooks and
-# the x64 re-run came last and one worker finished minutes before the other.
-HEAVY_FIRST = ("test_notebooks.py", "test_blackdrops.py", "test_discrepancy_hexapod.py",
-               "test_x64_subset.py", "test_discrepancy.py", "test_bo.py", "test_rte_hexapod.py",
-               "test_rte.py")
-
-
 def pytest_collection_modifyitems(config, items):
     if os.environ.get("JAXMDRL_X64_SUBSET") == "1":
         keep = [it for it in items if it.get_closest_marker("x64")]
         deselected = [it for it in items if not it.get_closest_marker("x64")]
         config.hook.pytest_deselected(items=deselected)
         items[:] = keep
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    order = {id(it): (rank.get(os.path.basename(str(it.path)), len(rank)), n)
-             for n, it in enumerate(items)}
-    items.sort(key=lambda it: order[id(it)])
 
 
 @pytest.fixture
