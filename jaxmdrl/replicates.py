@@ -68,6 +68,17 @@ def _meta_json(meta: dict) -> str:
     return json.dumps(meta, sort_keys=True, default=str)
 
 
+def check_same_settings(checkpoint: str, saved: dict, current: dict) -> None:
+    """Refuse to resume ``checkpoint`` (written with settings ``saved``) with other
+    settings: one line naming every setting that differs, old and new value."""
+    diff = sorted(k for k in set(saved) | set(current)
+                  if _meta_json({"v": saved.get(k)}) != _meta_json({"v": current.get(k)}))
+    check(not diff, f"cannot resume {checkpoint!r}: it was written with "
+          + ", ".join(f"{k}={saved.get(k)!r}" for k in diff) + " but this run has "
+          + ", ".join(f"{k}={current.get(k)!r}" for k in diff)
+          + "; rerun with the same settings or drop --resume")
+
+
 def run_replicates(fn: Callable, keys, per_call: int, *, checkpoint: str | None = None,
                    resume: bool = False, meta: dict | None = None, progress: bool = True,
                    desc: str = "replicates",
@@ -111,13 +122,7 @@ def run_replicates(fn: Callable, keys, per_call: int, *, checkpoint: str | None 
     done_chunks = 0
     if resume and checkpoint and os.path.exists(checkpoint):
         saved = load_npz(checkpoint, required=("meta", "done_chunks"))
-        old = json.loads(str(saved["meta"]))
-        diff = sorted(k for k in set(old) | set(full_meta)
-                      if _meta_json({"v": old.get(k)}) != _meta_json({"v": full_meta.get(k)}))
-        check(not diff, f"cannot resume {checkpoint!r}: it was written with "
-              + ", ".join(f"{k}={old.get(k)!r}" for k in diff) + " but this run has "
-              + ", ".join(f"{k}={full_meta.get(k)!r}" for k in diff)
-              + "; rerun with the same settings or drop --resume")
+        check_same_settings(checkpoint, json.loads(str(saved["meta"])), full_meta)
         done_chunks = int(saved["done_chunks"])
         for i, buf in enumerate(buffers):
             buf[:done_chunks * per_call] = saved[f"leaf{i}"]

@@ -140,8 +140,9 @@ def _refit(key, params0: GPParams, post: GPPosterior, config: FitConfig) -> GPPo
     Under ``vmap`` on a CPU the replicates are fitted one after another (``lax.map``): a
     vmapped L-BFGS runs every replicate x restart until the slowest one is done, and on a
     CPU, where the batch runs no faster than its members, the others' masked passes are pure
-    cost (BO on Hartmann-6, 10 seeds, 150 trials refitted every 5: 44 s vmapped against
-    27 s one after another). Other platforms keep the vmapped fit."""
+    cost (BO on Hartmann-6, 10 seeds, 150 trials refitted every 5, run time after
+    compilation: 36.5 s vmapped, 20.3 s one after another). Other platforms keep the
+    vmapped fit."""
     impl = jax.random.key_impl(key)
 
     def one(key_data, params0, post):

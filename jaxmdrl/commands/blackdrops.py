@@ -110,6 +110,7 @@ def run(args) -> int:
     import numpy as np
 
     from jaxmdrl.methods import blackdrops as bd
+    from jaxmdrl.replicates import check_same_settings
     from jaxmdrl.utils import (check, device_description, load_npz, save_npz_atomic,
                                write_json_atomic)
 
@@ -129,12 +130,7 @@ def run(args) -> int:
     saved = None
     if args.resume and os.path.exists(args.checkpoint):
         saved = load_npz(args.checkpoint, required=("meta", "episodes_done", "timings"))
-        old = json.loads(str(saved["meta"]))
-        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-        check(not diff, f"cannot resume {args.checkpoint!r}: it was written with "
-              + ", ".join(f"{k}={old.get(k)!r}" for k in diff) + " but this run has "
-              + ", ".join(f"{k}={settings.get(k)!r}" for k in diff)
-              + "; rerun with the same settings or drop --resume")
+        check_same_settings(args.checkpoint, json.loads(str(saved["meta"])), settings)
     driver = bd.ReplicatedRun(config, jax.random.key(args.seed), args.replicates)
     r0 = np.asarray(driver.first.reward)
     print(f"[blackdrops] {config.task.ASSET} prior={config.prior} R={args.replicates} "
@@ -142,16 +138,18 @@ def run(args) -> int:
           f"median {np.median(r0):.2f} | compile {driver.compile_s:.1f} s", flush=True)
     recs, timings = [driver.first], []
 
+    def stacked():  # records of every episode so far, leaves [R, episodes + 1, ...]
+        return jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+
     def save_checkpoint():
         if args.checkpoint:
-            records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
+            records = stacked()
             save_npz_atomic(args.checkpoint, meta=np.asarray(json.dumps(settings)),
                             timings=np.asarray(json.dumps(timings)), **driver.snapshot(),
                             **{f"record{i}": a for i, a in enumerate(jax.tree.leaves(records))})
 
     def document(complete: bool) -> dict:
-        records = jax.tree_util.tree_map(lambda *a: np.stack(a, axis=1), *recs)
-        out = bd.summarise(config, records, timings)
+        out = bd.summarise(config, stacked(), timings)
         out["summary"]["compile_s"] = driver.compile_s
         return {"command": NAME, "device": device_description(), "seed": args.seed,
                 # False while episodes remain: the file is rewritten after every episode,
@@ -162,8 +160,8 @@ def run(args) -> int:
     if saved is not None:
         driver.restore(saved)
         leaves, treedef = jax.tree.flatten(driver.first)
-        stacked = jax.tree.unflatten(treedef, [saved[f"record{i}"] for i in range(len(leaves))])
-        recs = [jax.tree.map(lambda a: a[:, e], stacked) for e in range(driver.episodes_done + 1)]
+        done = jax.tree.unflatten(treedef, [saved[f"record{i}"] for i in range(len(leaves))])
+        recs = [jax.tree.map(lambda a: a[:, e], done) for e in range(driver.episodes_done + 1)]
         timings = json.loads(str(saved["timings"]))
         print(f"[blackdrops] resumed from {args.checkpoint}: {driver.episodes_done} learned "
               f"episode(s) done", flush=True)
