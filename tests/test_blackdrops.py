@@ -298,11 +298,13 @@ def test_command_json_keeps_finished_episodes_when_a_run_stops(tmp_path, monkeyp
 
 
 def test_driver_restored_from_a_snapshot_runs_the_episodes_of_one_never_stopped():
-    """ReplicatedRun.snapshot after learned episode 1, restored after episode 2 has run:
-    the driver runs episode 2 again, bit for bit (records and state). The snapshot holds
-    everything an episode depends on besides the compiled programs, which a new driver
-    with the same config compiles identically; reusing this driver's keeps the test to
-    one compilation."""
+    """ReplicatedRun.snapshot before learned episode 1, restored after that episode has
+    run: the driver runs episode 1 again, bit for bit (records and state), and still has
+    episode 2 to go. The snapshot holds everything an episode depends on besides the
+    compiled programs (the carried key, every leaf of the state, the episodes done), which
+    a new driver with the same config compiles identically; reusing this driver's keeps
+    the test to one compilation of each phase (a phase compiles in ~35 s on a 2-core CPU;
+    the command's resume after episode k is tested below, with a fake driver)."""
     import argparse
 
     from jaxmdrl.commands import blackdrops as cmd
@@ -313,21 +315,21 @@ def test_driver_restored_from_a_snapshot_runs_the_episodes_of_one_never_stopped(
         ["--backend", "analytic", "--episodes", "2", "--replicates", "2", "--max-evals", "100",
          "--rollouts", "1", "--starts", "1"]))
     driver = bd.ReplicatedRun(config, jax.random.key(3), 2)
-    episodes = driver.episodes()
-    next(episodes)
     snap = driver.snapshot()
-    second_ep = next(episodes)
+    first_ep = next(driver.episodes())
     state_after = [np.asarray(a) for a in jax.tree.leaves(driver.state)]
-    assert driver.episodes_done == 2
-    driver.restore(snap)
     assert driver.episodes_done == 1
-    rest = list(driver.episodes())
-    assert len(rest) == 1 and driver.episodes_done == 2
-    for a, b in zip(jax.tree.leaves(rest[0]["record"]), jax.tree.leaves(second_ep["record"])):
+    driver.restore(snap)
+    assert driver.episodes_done == 0
+    again = next(driver.episodes())
+    assert driver.episodes_done == 1
+    for a, b in zip(jax.tree.leaves(again["record"]), jax.tree.leaves(first_ep["record"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for a, b in zip(jax.tree.leaves(driver.state), state_after):
         np.testing.assert_array_equal(np.asarray(a), b)
-    assert float(np.max(np.asarray(second_ep["record"].evals))) > 0  # it did optimise
+    assert float(np.max(np.asarray(first_ep["record"].evals))) > 0  # it did optimise
+    # the state moved on (a restore that changed nothing would pass the checks above)
+    assert any(not np.array_equal(snap[f"state{i}"], b) for i, b in enumerate(state_after))
 
 
 def test_command_checkpoint_resumes_after_the_last_saved_episode(tmp_path, monkeypatch):
