@@ -446,9 +446,10 @@ def test_tril_inverse_matches_numpy_for_every_padding(x64):
     from jaxmdrl.gp._linalg import tril_inverse
 
     rng = np.random.default_rng(3)
+    inverse = jax.jit(tril_inverse)  # one compilation per size (eagerly, every op compiles)
     for C in (1, 2, 3, 7, 8, 9, 16, 17, 31, 150, 257):
         A = rng.normal(size=(C, C))
         L = np.linalg.cholesky(A @ A.T + C * np.eye(C))
         ref = np.linalg.inv(L)
-        got = np.asarray(tril_inverse(jnp.asarray(L)))
+        got = np.asarray(inverse(jnp.asarray(L)))
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max(), err_msg=str(C))

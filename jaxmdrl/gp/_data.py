@@ -8,6 +8,7 @@ masks them out, so their content never changes a prediction. Points that do not 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxmdrl.utils import dataclass
@@ -52,6 +53,7 @@ def data_from_arrays(X, Y, capacity: int | None = None) -> GPData:
     return data_add_batch(data, X, Y)
 
 
+@jax.jit
 def data_add(data: GPData, x, y) -> GPData:
     """Append one point ``x [D]``, ``y [E]`` (or scalar for E = 1); dropped when full."""
     C = data.X.shape[0]
@@ -62,6 +64,7 @@ def data_add(data: GPData, x, y) -> GPData:
     return GPData(X, Y, jnp.minimum(data.count + 1, C).astype(jnp.int32))
 
 
+@jax.jit
 def data_add_batch(data: GPData, X, Y, valid=None) -> GPData:
     """Append ``X [B, D]``, ``Y [B, E]``; rows with ``valid [B]`` False are skipped; rows
     that do not fit are dropped."""

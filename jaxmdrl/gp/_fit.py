@@ -14,6 +14,7 @@ objective and a final clip. Optional PILCO penalty (Deisenroth 2010, ``hypCurb.m
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -160,6 +161,7 @@ def _minimise(objective, p0, config: FitConfig):
     return lbfgs_minimise(objective, p0, config.max_steps, config.tol)
 
 
+@functools.partial(jax.jit, static_argnames=("config", "jitter"))
 @full_precision
 def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
         jitter: float | None = None, warm: GPParams | None = None) -> tuple[GPParams, FitInfo]:

@@ -22,6 +22,7 @@ inverse factor ``L^-1`` so that predictions and updates are matrix products.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -168,6 +169,7 @@ def _lml_outputs(params: GPParams, X, R, mask, count, jitter):
     return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
 
 
+@functools.partial(jax.jit, static_argnames=("jitter",))
 @full_precision
 def log_marginal_likelihood(params: GPParams, data: GPData, jitter: float | None = None):
     """``log p(Y[:, e] | X, params)`` for each output, ``[E]`` (R&W Alg. 2.1, line 8).
@@ -199,6 +201,7 @@ class GPPosterior:
     jitter: float = static_field()
 
 
+@functools.partial(jax.jit, static_argnames=("jitter",))
 @full_precision
 def condition(params: GPParams, data: GPData, jitter: float | None = None) -> GPPosterior:
     """Condition the GP on ``data`` (a full refit of the factor, O(C^3) per output)."""
@@ -226,6 +229,7 @@ def _refresh_alpha(post: GPPosterior, data: GPData, chol, chol_inv) -> GPPosteri
                        post.jitter)
 
 
+@jax.jit
 @full_precision
 def append(post: GPPosterior, x, y) -> GPPosterior:
     """Add one observation ``x [D]``, ``y [E]`` and update the factor in O(C^2) per output
@@ -253,6 +257,7 @@ def append(post: GPPosterior, x, y) -> GPPosterior:
     return _refresh_alpha(post, data_add(data, x, y), chol, chol_inv)
 
 
+@jax.jit
 def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     """Add ``X [B, D]``, ``Y [B, E]`` one row at a time with :func:`append` (``valid [B]``
     masks rows out). O(B C^2) per output."""
@@ -268,6 +273,7 @@ def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     return post
 
 
+@functools.partial(jax.jit, static_argnames=("full_cov", "include_noise",))
 @full_precision
 def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool = False):
     """Posterior of the latent function at ``Xs [M, D]``.
@@ -299,6 +305,7 @@ def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool =
     return mean, second.T
 
 
+@jax.jit
 @full_precision
 def predict_mean(post: GPPosterior, Xs):
     """Posterior mean only ``[M, E]`` (no triangular solve: O(M C) per output)."""
@@ -318,6 +325,7 @@ def predict_one(post: GPPosterior, x, include_noise: bool = False):
     return m[0], v[0]
 
 
+@jax.jit
 @full_precision
 def posterior_log_marginal_likelihood(post: GPPosterior):
     """``[E]`` log marginal likelihood from the stored factor (no refactorisation)."""
