@@ -140,7 +140,7 @@ def test_vmapped_refit_equals_each_replicate_refitted_alone():
         state, _ = bo.bo_run(key, params, bo.branin, space, config, num_steps=8)
         return state
 
-    states = jax.vmap(prepare)(jax.random.split(jax.random.key(5), 3))
+    states = jax.jit(jax.vmap(prepare))(jax.random.split(jax.random.key(5), 3))
     x = jnp.array([0.3, 0.6])
     y = bo.branin(x)
     def keys():  # the same three keys, as fresh arrays for every use (key-reuse checker)
