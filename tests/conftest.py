@@ -31,7 +31,10 @@ from threadpoolctl import threadpool_limits  # noqa: E402  (scikit-learn's depen
 threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this file
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
-if os.environ.get("PYTEST_XDIST_WORKER"):  # one cache per pytest-xdist worker (see below)
+# one cache per pytest-xdist worker (see above); "off" stays off (the x64 re-run is started
+# from a worker and inherits its PYTEST_XDIST_WORKER: until 2026-12-19 that turned "off"
+# into a cache folder ./off/gw0 in the working directory)
+if os.environ.get("PYTEST_XDIST_WORKER") and _CACHE != "off":
     _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
 if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x64_subset.py)
     os.makedirs(_CACHE, exist_ok=True)
