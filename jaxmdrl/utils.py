@@ -168,7 +168,8 @@ def full_precision(fn):
     JVP/VJP), which JAX traces outside the primal's call, carry the decorator themselves.
     XLA:CPU computes float32 products in full precision anyway, so when the default
     backend is the CPU the decorator leaves the traced program as it was (set
-    ``FULL_PRECISION_ON_CPU = True`` to mark the products there too, as the tests do).
+    ``FULL_PRECISION_ON_CPU = True`` to mark the products there too, as the tests do; it is
+    read at trace time, so call ``jax.clear_caches()`` after changing it).
     """
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):

@@ -26,8 +26,13 @@ DOT = re.compile(r"stablehlo\.dot_general[^\n]*")
 @pytest.fixture(autouse=True)
 def traced_as_for_a_gpu(monkeypatch):
     """On a CPU the decorator leaves programs unchanged (XLA:CPU ignores the setting);
-    here it marks them as it does for a GPU."""
+    here it marks them as it does for a GPU. The flag is read when a function is traced,
+    and gp's entry points are jitted (their traces cached), so the caches are cleared
+    whenever it changes."""
+    jax.clear_caches()
     monkeypatch.setattr(utils, "FULL_PRECISION_ON_CPU", True)
+    yield
+    jax.clear_caches()
 
 
 def _dot_precisions(fn, *args):
@@ -102,6 +107,7 @@ def test_cmaes_products_are_traced_at_full_precision():
 def test_cpu_programs_are_left_as_they_were(monkeypatch):
     """Off (the default): on a CPU the products keep XLA's default, elsewhere they are full."""
     monkeypatch.setattr(utils, "FULL_PRECISION_ON_CPU", False)
+    jax.clear_caches()
     params, data, X = _problem()
     dots, low = _dot_precisions(lambda p, dt, xs: gp.predict(gp.condition(p, dt), xs), params, data, X[:3])
     expected_low = len(dots) if jax.default_backend() == "cpu" else 0

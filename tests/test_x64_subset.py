@@ -16,6 +16,15 @@ It failed once more (session 10, 2026-12-18) with a cache directory that only th
 had written, the Matern posterior mean again off by up to 42 %: a process reading its own
 entries is enough. The re-run now has no persistent cache at all (its programs are small and
 its fresh directory never served another run, so nothing is lost).
+
+Correction (2026-12-19): until then it was not "none". The re-run is started from a
+pytest-xdist worker and inherits PYTEST_XDIST_WORKER, and tests/conftest.py appended the
+worker's name to JAXMDRL_JAX_CACHE before testing for "off": the re-run read and wrote a
+persistent cache in ./off/gw0 (relative to the working directory), kept from one run to
+the next in a working copy. The session-10 failure "with a cache directory that only this
+re-run had written" was that folder. conftest.py now leaves "off" off; since the Matern
+kernel reads one materialised squared distance (gp/_kernels.py, the same day), whether the
+flake was the cache or XLA's recomputation of the cancelling r2 is not settled.
 """
 
 import os
