@@ -31,12 +31,12 @@ from threadpoolctl import threadpool_limits  # noqa: E402  (scikit-learn's depen
 threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this file
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
-# one cache per pytest-xdist worker (see above); "off" stays off (the x64 re-run is started
-# from a worker and inherits its PYTEST_XDIST_WORKER: until 2026-12-19 that turned "off"
-# into a cache folder ./off/gw0 in the working directory)
-if os.environ.get("PYTEST_XDIST_WORKER") and _CACHE != "off":
-    _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
 if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x64_subset.py)
+    # one cache per pytest-xdist worker (see above). The test for "off" comes first: the
+    # x64 re-run, started from a worker, inherits PYTEST_XDIST_WORKER, and until 2026-12-19
+    # the worker's name was appended before it, making "off" a cache folder ./off/gw0.
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
     os.makedirs(_CACHE, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

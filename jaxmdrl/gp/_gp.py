@@ -273,7 +273,7 @@ def append_batch(post: GPPosterior, X, Y, valid=None) -> GPPosterior:
     return post
 
 
-@functools.partial(jax.jit, static_argnames=("full_cov", "include_noise",))
+@functools.partial(jax.jit, static_argnames=("full_cov", "include_noise"))
 @full_precision
 def predict(post: GPPosterior, Xs, full_cov: bool = False, include_noise: bool = False):
     """Posterior of the latent function at ``Xs [M, D]``.
