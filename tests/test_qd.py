@@ -248,6 +248,51 @@ def test_isoline_and_gaussian_variation_statistics_and_bounds():
     assert abs(g.std() - 0.05) < 0.0015
 
 
+def test_sampled_mutation_is_sferes_gen_sampled():
+    """Cully et al. 2015's operator: genes on 21 levels of [0, 1]; each gene redrawn with
+    probability 0.05 among all 21 levels (its own included), the others kept bit for bit."""
+    levels = np.linspace(0.0, 1.0, 21)
+    g = np.asarray(qd.sampled_genotypes(jax.random.key(30), 20_000, 36, 21), np.float64)
+    idx = np.rint(g * 20).astype(int)
+    np.testing.assert_allclose(g, levels[idx], atol=1e-7)  # on the grid
+    counts = np.bincount(idx.ravel(), minlength=21)
+    chi2 = ((counts - counts.mean()) ** 2 / counts.mean()).sum()
+    assert chi2 < 50  # 20 dof: P(> 50) ~ 2e-4
+    parents = jnp.asarray(levels[idx], jnp.float32)
+    child = np.asarray(jax.jit(qd.sampled_mutation, static_argnums=(2, 3))(
+        jax.random.key(31), parents, 0.05, 21))
+    kept = child == np.asarray(parents)
+    redrawn = np.rint(child * 20).astype(int)
+    np.testing.assert_allclose(child, levels[redrawn], atol=1e-7)
+    # P(changed) = rate * 20/21 (a redraw may pick the gene's own level)
+    n = child.size
+    p_changed = 0.05 * 20 / 21
+    assert abs((~kept).mean() - p_changed) < 4 * np.sqrt(p_changed * (1 - p_changed) / n)
+    # the genes that changed are uniform over the 20 other levels: relative to the parent
+    # level, (new - old) mod 21 is uniform on 1..20
+    shift = ((redrawn - idx) % 21)[~kept]
+    c = np.bincount(shift, minlength=21)[1:]
+    chi2 = ((c - c.mean()) ** 2 / c.mean()).sum()
+    assert c.sum() > 30_000 and chi2 < 48  # 19 dof: P(> 48) ~ 2e-4
+    # mutation decisions are independent across genes: changes per child ~ Binomial(36, p)
+    per_child = (~kept).sum(1)
+    assert abs(per_child.var() - 36 * p_changed * (1 - p_changed)) < 0.08
+    # other bounds and levels
+    c2 = np.asarray(qd.sampled_mutation(jax.random.key(32), jnp.full((1000, 8), -1.0), 1.0,
+                                        3, -1.0, 1.0))
+    assert set(np.unique(c2)) == {-1.0, 0.0, 1.0}
+    with pytest.raises(ValueError, match="mutation_rate"):
+        qd.MapElitesConfig(variation="sampled", mutation_rate=0.0).validate()
+    # through the loop: every elite's genes stay on the 21 levels
+    tess = qd.grid_tessellation((10, 10), 0.0, 1.0)
+    config = qd.MapElitesConfig(batch_size=64, variation="sampled").validate()
+    s, m = jax.jit(lambda k: qd.run_chunk(k, qd.map_elites_init(tess, 10), config, qd.arm,
+                                          30))(jax.random.key(33))
+    arch = np.asarray(s.archive.genotypes)[np.asarray(s.archive.filled)]
+    np.testing.assert_allclose(arch, levels[np.rint(arch * 20).astype(int)], atol=1e-7)
+    assert m["coverage"][-1] > m["coverage"][0] and np.all(np.diff(m["max_fitness"]) >= 0)
+
+
 def test_select_uniform_only_filled_cells_and_uniformly():
     filled = np.zeros(300, bool)
     filled[np.random.default_rng(6).choice(300, 37, replace=False)] = True

@@ -42,10 +42,17 @@ def add_arguments(p) -> None:
                    help="hexapod physics: the XML's solver settings, or the GPU preset "
                         "(3/4 Newton iterations, frictionless torso contact; ~1.4x on an H100)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variation", choices=("isoline", "gaussian"), default="isoline")
+    p.add_argument("--variation", choices=("isoline", "gaussian", "sampled"), default="isoline",
+                   help="iso+line-DD, Gaussian mutation, or Cully et al. 2015's operator "
+                        "(Sferes2 gen::Sampled: genes on --values levels, each redrawn with "
+                        "probability --mutation-rate, no crossover)")
     p.add_argument("--iso-sigma", type=float, default=0.01)
     p.add_argument("--line-sigma", type=float, default=0.2)
     p.add_argument("--sigma", type=float, default=0.05, help="gaussian mutation sigma")
+    p.add_argument("--mutation-rate", type=float, default=0.05,
+                   help="sampled: per-gene mutation probability (Cully et al.: 0.05)")
+    p.add_argument("--values", type=int, default=21,
+                   help="sampled: levels per gene in [0, 1] (Cully et al.: 21, step 0.05)")
     p.add_argument("--epsilon", type=float, default=None,
                    help="replacement tolerance of Cully et al. 2015 (their hexapod map: 0.05 "
                         "m): within it of a cell's best, the gait nearest the cell centre "
@@ -96,6 +103,9 @@ def run(args) -> int:
     check(batch >= 1, f"--batch must be >= 1, got {batch}")
     check(args.epsilon is None or args.epsilon >= 0,
           f"--epsilon must be >= 0 (metres of fitness), got {args.epsilon}")
+    check(0.0 < args.mutation_rate <= 1.0,
+          f"--mutation-rate must be in (0, 1], got {args.mutation_rate}")
+    check(2 <= args.values <= 65536, f"--values must be in [2, 65536], got {args.values}")
     chunk = args.chunk or (20 if gpu else 4)
     spec = TASKS[args.task]
     evaluate, host, backend = hexapod_evaluator(args.task, args.backend, args.physics)
@@ -104,7 +114,8 @@ def run(args) -> int:
     config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
                                 iso_sigma=args.iso_sigma, line_sigma=args.line_sigma,
                                 sigma=args.sigma, qd_offset=spec["qd_offset"],
-                                epsilon=args.epsilon)
+                                epsilon=args.epsilon, mutation_rate=args.mutation_rate,
+                                num_values=args.values)
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
@@ -138,7 +149,9 @@ def run(args) -> int:
             "config": {"task": args.task, "evals": args.evals, "batch": batch, "chunk": chunk,
                        "backend": backend, "variation": args.variation,
                        "iso_sigma": args.iso_sigma, "line_sigma": args.line_sigma,
-                       "sigma": args.sigma, "grid": list(spec["shape"]),
+                       "sigma": args.sigma, "mutation_rate": args.mutation_rate,
+                       "values": args.values, "epsilon": args.epsilon,
+                       "grid": list(spec["shape"]),
                        "episode_s": spec["episode_s"], "out": args.out},
             "summary": summary, "replicates": [],
             "interrupted": result.interrupted})

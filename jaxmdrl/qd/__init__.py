@@ -5,7 +5,8 @@
   search); :func:`archive_init`, :func:`archive_insert` (best of batch per cell, invalid
   or rejected candidates dropped by an out-of-range scatter), :func:`archive_metrics`.
 - Variation: :func:`isoline_variation` (iso+line-DD), :func:`gaussian_mutation`,
-  :func:`uniform_genotypes`, :func:`select_uniform`.
+  :func:`sampled_mutation` / :func:`sampled_genotypes` (Sferes2's ``gen::Sampled``, Cully
+  et al. 2015's operator), :func:`uniform_genotypes`, :func:`select_uniform`.
 - Algorithm: :class:`MapElitesConfig`, :class:`MapElitesState`, :func:`map_elites_init`,
   :func:`ask`, :func:`tell`, :func:`step` (a ``lax.scan`` body), :func:`run_chunk`,
   :func:`make_run_chunk`.
@@ -21,8 +22,8 @@ from jaxmdrl.qd._driver import MapElitesResult, load_archive, run_map_elites, sa
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     map_elites_init, run_chunk, step, tell)
 from jaxmdrl.qd._tasks import arm
-from jaxmdrl.qd._variation import (gaussian_mutation, isoline_variation, select_uniform,
-                                   uniform_genotypes)
+from jaxmdrl.qd._variation import (gaussian_mutation, isoline_variation, sampled_genotypes,
+                                   sampled_mutation, select_uniform, uniform_genotypes)
 
 __all__ = [
     "CVTTessellation", "GridTessellation", "MapElitesArchive", "archive_init",
@@ -30,5 +31,5 @@ __all__ = [
     "MapElitesResult", "load_archive", "run_map_elites", "save_archive",
     "MapElitesConfig", "MapElitesState", "ask", "make_run_chunk", "map_elites_init",
     "run_chunk", "step", "tell", "arm", "gaussian_mutation", "isoline_variation",
-    "select_uniform", "uniform_genotypes",
+    "sampled_genotypes", "sampled_mutation", "select_uniform", "uniform_genotypes",
 ]

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxmdrl.qd._archive import MapElitesArchive, archive_init, archive_insert, archive_metrics
-from jaxmdrl.qd._variation import (gaussian_mutation, isoline_variation, select_uniform,
-                                   uniform_genotypes)
+from jaxmdrl.qd._variation import (gaussian_mutation, isoline_variation, sampled_genotypes,
+                                   sampled_mutation, select_uniform, uniform_genotypes)
 from jaxmdrl.utils import check, dataclass, static_field
 
 Evaluate = Callable[[jax.Array], tuple]
@@ -32,8 +32,12 @@ class MapElitesConfig:
     """Static configuration (changing any field recompiles).
 
     batch_size: B candidates per iteration. low, high: genotype bounds (children are
-    clipped). variation: ``"isoline"`` (iso+line-DD, iso_sigma / line_sigma) or
-    ``"gaussian"`` (sigma). init_batches: number of uniform-random batches first.
+    clipped). variation: ``"isoline"`` (iso+line-DD, iso_sigma / line_sigma),
+    ``"gaussian"`` (sigma) or ``"sampled"`` (Sferes2's ``gen::Sampled``, the operator of
+    Cully et al. 2015's maps: genes take ``num_values`` evenly spaced values of
+    ``[low, high]``, initial genotypes are drawn among them, and each gene of a child
+    is redrawn with probability ``mutation_rate``; their hexapod: 21 values, 0.05).
+    init_batches: number of uniform-random batches first.
     qd_offset: added to every filled cell's fitness in the QD score. epsilon: None for
     MAP-Elites' strict-improvement replacement, or the fitness tolerance of Cully et al.
     2015's rule (within epsilon of the best, the most central descriptor wins; see
@@ -50,11 +54,17 @@ class MapElitesConfig:
     init_batches: int = static_field(default=1)
     qd_offset: float = static_field(default=0.0)
     epsilon: float | None = static_field(default=None)
+    mutation_rate: float = static_field(default=0.05)
+    num_values: int = static_field(default=21)
 
     def validate(self) -> "MapElitesConfig":
         check(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
-        check(self.variation in ("isoline", "gaussian"),
-              f"variation must be 'isoline' or 'gaussian', got {self.variation!r}")
+        check(self.variation in ("isoline", "gaussian", "sampled"),
+              f"variation must be 'isoline', 'gaussian' or 'sampled', got {self.variation!r}")
+        check(0.0 < self.mutation_rate <= 1.0,
+              f"mutation_rate must be in (0, 1], got {self.mutation_rate}")
+        check(2 <= self.num_values <= 65536,
+              f"num_values must be in [2, 65536], got {self.num_values}")
         check(self.high > self.low, f"need high > low, got {self.low}, {self.high}")
         check(self.init_batches >= 1, "init_batches must be >= 1")
         check(self.epsilon is None or self.epsilon >= 0,
@@ -86,12 +96,20 @@ def ask(key: jax.Array, state: MapElitesState, config: MapElitesConfig) -> jax.A
     key_init, key_select, key_vary = jax.random.split(key, 3)
     filled = archive.filled
 
-    random = uniform_genotypes(key_init, b, d, config.low, config.high, dtype)
+    if config.variation == "sampled":
+        random = sampled_genotypes(key_init, b, d, config.num_values, config.low, config.high,
+                                   dtype)
+    else:
+        random = uniform_genotypes(key_init, b, d, config.low, config.high, dtype)
     if config.variation == "isoline":
         parents = select_uniform(key_select, filled, (2, b))
         children = isoline_variation(key_vary, archive.genotypes[parents[0]],
                                      archive.genotypes[parents[1]], config.iso_sigma,
                                      config.line_sigma, config.low, config.high)
+    elif config.variation == "sampled":
+        parents = select_uniform(key_select, filled, (b,))
+        children = sampled_mutation(key_vary, archive.genotypes[parents], config.mutation_rate,
+                                    config.num_values, config.low, config.high)
     else:
         parents = select_uniform(key_select, filled, (b,))
         children = gaussian_mutation(key_vary, archive.genotypes[parents], config.sigma,

@@ -94,6 +94,42 @@ def gaussian_mutation(key: jax.Array, x: jax.Array, sigma: float, low=None,
     return _clip(x + sigma * normal16(key, x.shape, x.dtype), low, high)
 
 
+def _grid_values(index: jax.Array, num_values: int, low, high, dtype) -> jax.Array:
+    """Value ``low + index * (high - low) / (num_values - 1)`` of the grid index."""
+    step = (high - low) / (num_values - 1)
+    return (low + index.astype(jnp.float32) * step).astype(dtype)
+
+
+def _grid_index(bits: jax.Array, num_values: int) -> jax.Array:
+    """An index in ``[0, num_values)`` from the low 16 bits of ``bits`` (multiply-shift:
+    each index gets ``floor`` or ``ceil`` of ``65536 / num_values`` of the 16-bit words)."""
+    return ((bits & 0xFFFF) * jnp.uint32(num_values)) >> 16
+
+
+def sampled_genotypes(key: jax.Array, batch_size: int, genotype_dim: int, num_values: int,
+                      low=0.0, high=1.0, dtype=jnp.float32) -> jax.Array:
+    """``[B, D]`` genotypes whose genes are drawn uniformly among ``num_values`` evenly
+    spaced values of ``[low, high]`` (Sferes2's ``gen::Sampled`` initialisation)."""
+    bits = fast_bits(key, (batch_size, genotype_dim))
+    return _grid_values(_grid_index(bits, num_values), num_values, low, high, dtype)
+
+
+def sampled_mutation(key: jax.Array, x: jax.Array, rate: float, num_values: int, low=0.0,
+                     high=1.0) -> jax.Array:
+    """Sferes2's ``gen::Sampled`` mutation, the operator of Cully et al. 2015's hexapod
+    maps (21 values, rate 0.05, no crossover): each gene of ``x [B, D]`` independently,
+    with probability ``rate``, takes a value drawn uniformly among the ``num_values``
+    evenly spaced values of ``[low, high]`` (possibly its own); the other genes are kept
+    bit for bit. One :func:`fast_bits` word per gene: the high 16 bits decide whether it
+    mutates (probability ``round(rate * 65536) / 65536``), the low 16 bits pick the value.
+    """
+    bits = fast_bits(key, x.shape)
+    threshold = jnp.uint32(min(65536, max(0, round(rate * 65536))))
+    mutate = (bits >> 16) < threshold
+    value = _grid_values(_grid_index(bits, num_values), num_values, low, high, x.dtype)
+    return jnp.where(mutate, value, x)
+
+
 def _clip(x, low, high):
     if low is None and high is None:
         return x
