@@ -22,6 +22,7 @@ tree and a search of a given config never changes a shape.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -373,8 +374,12 @@ class RootStats(NamedTuple):
     valid: jax.Array
 
 
+@jax.jit
 def root_stats(tree: MCTSTree) -> RootStats:
-    """The root's children of an (unbatched) tree; vmap it for a batch of trees."""
+    """The root's children of an (unbatched) tree; vmap it for a batch of trees.
+
+    This, :func:`merge_root_stats` and :func:`best_child` are jitted (an eager call is one
+    compiled program instead of one per operation)."""
     children = tree.node_children[0]
     valid = children >= 0
     idx = jnp.maximum(children, 0)
@@ -383,6 +388,7 @@ def root_stats(tree: MCTSTree) -> RootStats:
     return RootStats(_get(tree.action, idx), visits, value, valid)
 
 
+@functools.partial(jax.jit, static_argnames=("num_actions",))
 def merge_root_stats(stats: RootStats, num_actions: int) -> RootStats:
     """Merge the roots of B trees (root parallelisation) whose actions are integer ids in
     ``[0, num_actions)``: visits and summed returns are added per id.
@@ -403,6 +409,7 @@ def merge_root_stats(stats: RootStats, num_actions: int) -> RootStats:
     return RootStats(jnp.arange(num_actions), visits, value, visits > 0)
 
 
+@functools.partial(jax.jit, static_argnames=("rule",))
 def best_child(stats: RootStats, rule: str = "visits", bonus: jax.Array | None = None,
                k: float = 0.0) -> jax.Array:
     """Index (into ``stats``' slots) of the action to execute.

@@ -13,6 +13,7 @@ drops it (the QDax repertoire's trick), and nothing ever changes shape.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -200,6 +201,7 @@ def archive_init(tessellation, genotype_dim: int, dtype=jnp.float32) -> MapElite
     )
 
 
+@functools.partial(jax.jit, static_argnames=("epsilon",))
 def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax.Array,
                    descriptors: jax.Array, valid: jax.Array | None = None,
                    epsilon: float | None = None):
@@ -219,6 +221,9 @@ def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax
     descriptor lies closest to the cell centre wins (ties: the elite, then the lowest
     batch index). With a batch of one this is exactly the sequential rule; fitness may
     drift down by up to ``epsilon`` per replacement, as in the original.
+
+    Jitted (``epsilon`` static): called eagerly it is one compiled program, not one per
+    operation; inside a caller's ``jit`` nothing changes.
     """
     c = archive.num_cells
     b = fitness.shape[0]
@@ -262,6 +267,7 @@ def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax
     return new, inserted
 
 
+@jax.jit
 def archive_metrics(archive: MapElitesArchive, qd_offset: float = 0.0) -> dict:
     """``coverage`` (fraction of cells filled, in [0, 1]), ``qd_score`` (sum over filled
     cells of ``fitness + qd_offset``), ``max_fitness`` (-inf when empty)."""
