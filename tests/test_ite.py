@@ -257,6 +257,16 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
                                   np.flatnonzero(filled))
     assert cli_main(["map-elites", "--evals", "8", "--epsilon", "-0.1",
                      "--out", str(tmp_path / "bad.npz")]) == 2  # one-line usage error
+    # Cully et al.'s operator: every gene of every elite on the 21 levels 0, 0.05, ..., 1
+    assert cli_main(["map-elites", "--evals", "48", "--batch", "24", "--backend", "native",
+                     "--variation", "sampled", "--out", str(out), "--json", str(js),
+                     "--no-progress"]) == 0
+    state, _, _ = qd.load_archive(str(out))
+    g = np.asarray(state.archive.genotypes)[np.asarray(state.archive.filled)]
+    assert g.size and np.abs(g * 20 - np.rint(g * 20)).max() < 1e-5
+    assert json.loads(js.read_text())["config"]["variation"] == "sampled"
+    assert cli_main(["map-elites", "--evals", "8", "--variation", "sampled",
+                     "--mutation-rate", "1.5", "--out", str(tmp_path / "bad.npz")]) == 2
 
 
 def test_command_says_which_acceptance_condition_a_damage_misses():
