@@ -438,6 +438,112 @@ def test_gamma_lengthscale_prior_gives_the_map_estimate(x64):
     assert abs(ls_map - (a - 1) / b) < abs(ls_ml - (a - 1) / b), (ls_map, ls_ml)
 
 
+# --------------------------------------------------------------------------- Matérn 3/2, LOO-CV
+def np_matern32(A, B, ls, var):
+    d = (A[:, None, :] - B[None, :, :]) / ls
+    r = np.sqrt(np.sum(d * d, -1))
+    return var * (1 + np.sqrt(3) * r) * np.exp(-np.sqrt(3) * r)
+
+
+def np_loo(K, y):
+    """sum_i log p(y_i | y_-i) by conditioning on the other N - 1 points, one at a time
+    (K includes the noise: the predictive is of a noisy observation)."""
+    total = 0.0
+    for i in range(len(y)):
+        o = np.arange(len(y)) != i
+        k = K[o, i]
+        mu = k @ np.linalg.solve(K[np.ix_(o, o)], y[o])
+        s2 = K[i, i] - k @ np.linalg.solve(K[np.ix_(o, o)], k)
+        total += -0.5 * np.log(2 * np.pi * s2) - 0.5 * (y[i] - mu) ** 2 / s2
+    return total
+
+
+@pytest.mark.x64
+def test_matern32_matches_sklearn(x64):
+    X, Y, Xs = _problem(3)
+    ls, var, noise = np.array([0.7, 1.3, 2.0]), 1.5, 0.05
+    k = gp.Matern32ARD.create(3, lengthscale=jnp.asarray(ls), variance=var)
+    sk_k = SkConstant(var, "fixed") * Matern(ls, "fixed", nu=1.5)
+    np.testing.assert_allclose(k(jnp.asarray(Xs), jnp.asarray(X)), sk_k(Xs, X), rtol=1e-10)
+    np.testing.assert_allclose(k(jnp.asarray(X), jnp.asarray(X)), np_matern32(X, X, ls, var),
+                               rtol=1e-10)
+    params = gp.init_params(k, gp.ZeroMean(), 1, noise=noise)
+    data = gp.data_from_arrays(X, Y[:, :1], capacity=32)
+    sk = GaussianProcessRegressor(sk_k, alpha=noise + 1e-10, optimizer=None).fit(X, Y[:, 0])
+    np.testing.assert_allclose(gp.log_marginal_likelihood(params, data, 1e-10)[0],
+                               sk.log_marginal_likelihood_value_, rtol=1e-9)
+    mean, v = gp.predict(gp.condition(params, data, 1e-10), jnp.asarray(Xs))
+    m_sk, s_sk = sk.predict(Xs, return_std=True)
+    np.testing.assert_allclose(mean[:, 0], m_sk, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(np.sqrt(v[:, 0]), s_sk, rtol=1e-7)
+    # the length-scale gradient of k(x, x) is 0 (not NaN) at r = 0
+    g = jax.grad(lambda p: p(jnp.asarray(X[:3]), jnp.asarray(X[:3])).trace())(k)
+    np.testing.assert_allclose(g.log_lengthscale, 0.0, atol=1e-12)
+
+
+@pytest.mark.x64
+def test_loo_matches_brute_force_and_autodiff(x64):
+    """R&W eqs. 5.10-5.12 from one factorisation = N separate conditionings, padding
+    included; the hand-written gradient = autodiff of a plain inverse-based formula."""
+    X, Y, _ = _problem(4)
+    kernel = (gp.Matern52ARD.create(3, lengthscale=jnp.array([0.8, 1.2, 0.6]), variance=1.3)
+              + gp.SquaredExpARD.create(3, lengthscale=2.0, variance=0.4))
+    params = gp.init_params(kernel, gp.ConstantMean.create(2, 0.3), 2, noise=0.03)
+    data = gp.data_from_arrays(X, Y, capacity=32)  # 7 padded rows
+    loo = gp.loo_log_predictive(params, data, 1e-10)
+    for e in range(2):
+        k = jax.tree_util.tree_map(lambda a: a[e], params.kernel)
+        K = np.asarray(k(jnp.asarray(X), jnp.asarray(X))) + (0.03 + 1e-10) * np.eye(25)
+        np.testing.assert_allclose(loo[e], np_loo(K, Y[:, e] - 0.3), rtol=1e-9)
+
+    def reference(p):
+        out = 0.0
+        for e in range(2):
+            k = jax.tree_util.tree_map(lambda a: a[e], p.kernel)
+            K = k(jnp.asarray(X), jnp.asarray(X)) + (jnp.exp(p.log_noise[e]) + 1e-10) * jnp.eye(25)
+            A = jnp.linalg.inv(K)
+            r = jnp.asarray(Y[:, e]) - p.mean.value[e]
+            mu_err = (A @ r) / jnp.diag(A)                  # y_i - mu_i
+            s2 = 1.0 / jnp.diag(A)
+            out += jnp.sum(-0.5 * jnp.log(2 * jnp.pi * s2) - 0.5 * mu_err ** 2 / s2)
+        return out
+
+    ours = jax.jit(jax.grad(lambda p: gp.loo_log_predictive(p, data, 1e-10).sum()))(params)
+    ref = jax.jit(jax.grad(reference))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.x64
+def test_fit_loo_reaches_scipy_optimum(x64, allow_key_reuse):
+    """FitConfig(objective="loo") reaches the LOO optimum that scipy's L-BFGS-B finds on
+    the brute-force NumPy LOO, and scores better on LOO than the maximum-likelihood fit."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-2, 2, (30, 2))
+    y = np.sin(2 * X[:, 0]) + 0.3 * X[:, 1] ** 2 + 0.05 * rng.normal(size=30)
+    y = y - y.mean()
+
+    def neg_loo(theta):  # log ls1, log ls2, log var, log noise
+        ls, var, noise = np.exp(theta[:2]), np.exp(theta[2]), np.exp(theta[3])
+        return -np_loo(np_se_ard(X, X, ls, var) + (noise + 1e-10) * np.eye(30), y)
+
+    best = min((minimize(neg_loo, x0, method="L-BFGS-B", bounds=[(-11.5, 11.5)] * 4)
+                for x0 in ([0.0, 0.0, 0.0, -2.3], [-1.0, 1.0, 1.0, -4.0], [1.0, -0.5, -1.0, -1.0])),
+               key=lambda r: r.fun)
+    params = gp.init_params(gp.SquaredExpARD.create(2), gp.ZeroMean(), 1, noise=0.1)
+    data = gp.data_from_arrays(X, y, capacity=40)
+    fit = jax.jit(gp.fit, static_argnums=3)
+    loo_fit, _ = fit(jax.random.key(2), params, data, gp.FitConfig(objective="loo", restarts=5))
+    ml_fit, _ = fit(jax.random.key(2), params, data, gp.FitConfig(restarts=5))
+    ours = float(gp.loo_log_predictive(loo_fit, data, 1e-10)[0])
+    assert ours >= -best.fun - 1e-5 * abs(best.fun), (ours, -best.fun)
+    assert ours >= float(gp.loo_log_predictive(ml_fit, data, 1e-10)[0])
+    with pytest.raises(ValueError, match="objective"):
+        fit(jax.random.key(2), params, data, gp.FitConfig(objective="cv"))
+
+
 @pytest.mark.x64
 def test_tril_inverse_matches_numpy_for_every_padding(x64):
     """The blocked triangular inverse (padded to b 2^k, base blocks b <= 8) equals

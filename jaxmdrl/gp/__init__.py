@@ -17,6 +17,7 @@ Typical use::
     mean, var = gp.predict(post, X_test)                # [M, E], [M, E]
 
 Kernels (leaves are log hyper-parameters): :class:`SquaredExpARD`, :class:`Matern52ARD`,
+:class:`Matern32ARD`,
 :class:`ConstantKernel`, sums and products (``k1 + k2``, ``k1 * k2``).
 Means: :class:`ZeroMean`, :class:`ConstantMean` (fitted), :class:`DataMean`,
 :class:`FunctionMean` (``m(x)``), :class:`ParametricMean` (``m(x, phi)``, ``phi`` fitted
@@ -36,6 +37,7 @@ from jaxmdrl.gp._gp import (
     default_jitter,
     init_params,
     log_marginal_likelihood,
+    loo_log_predictive,
     posterior_head,
     posterior_log_marginal_likelihood,
     predict,
@@ -45,6 +47,7 @@ from jaxmdrl.gp._gp import (
 from jaxmdrl.gp._kernels import (
     ConstantKernel,
     Kernel,
+    Matern32ARD,
     Matern52ARD,
     Product,
     SquaredExpARD,
@@ -63,8 +66,9 @@ __all__ = [
     "GPData", "data_init", "data_add", "data_add_batch", "data_from_arrays", "data_head",
     "GPParams", "GPPosterior", "init_params", "default_jitter", "data_mean",
     "condition", "append", "append_batch", "predict", "predict_mean", "predict_one",
-    "log_marginal_likelihood", "posterior_log_marginal_likelihood", "posterior_head",
+    "log_marginal_likelihood", "loo_log_predictive", "posterior_log_marginal_likelihood",
+    "posterior_head",
     "FitConfig", "FitInfo", "fit", "pilco_penalty",
-    "Kernel", "SquaredExpARD", "Matern52ARD", "ConstantKernel", "Sum", "Product",
+    "Kernel", "SquaredExpARD", "Matern52ARD", "Matern32ARD", "ConstantKernel", "Sum", "Product",
     "Mean", "ZeroMean", "ConstantMean", "DataMean", "FunctionMean", "ParametricMean",
 ]

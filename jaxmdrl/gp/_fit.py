@@ -1,4 +1,5 @@
-"""Hyper-parameter fitting: maximise the log marginal likelihood (R&W eq. 5.8).
+"""Hyper-parameter fitting: maximise the log marginal likelihood (R&W eq. 5.8) or the
+leave-one-out log predictive probability (R&W eq. 5.11, ``FitConfig(objective="loo")``).
 
 L-BFGS (``_lbfgs``: two-loop recursion, Armijo backtracking) or Adam (optax) over the log-space leaves
 of :class:`GPParams`, from ``restarts`` starting points vmapped in one compiled call:
@@ -23,7 +24,8 @@ import optax
 
 from jaxmdrl.gp._data import GPData
 from jaxmdrl.gp._lbfgs import lbfgs_minimise
-from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _masked_inputs, data_mean)
+from jaxmdrl.gp._gp import (GPParams, _jitter, _lml_outputs, _loo_outputs, _masked_inputs,
+                            data_mean)
 from jaxmdrl.utils import dataclass, full_precision, static_field
 
 _LOG_LO = math.log(1e-5)
@@ -35,7 +37,10 @@ _HINGE = 1e4
 class FitConfig:
     """Static settings of :func:`fit` (changing one recompiles).
 
-    ``optimizer``: ``"lbfgs"`` (default) or ``"adam"``; ``max_steps``: iterations per
+    ``objective``: ``"lml"`` (default; type-II maximum likelihood) or ``"loo"``
+    (leave-one-out cross-validation, R&W section 5.4.2, Limbo's ``KernelLooOpt``: more
+    robust to a misspecified kernel, since it scores predictions rather than the model's
+    own probability of the data); ``optimizer``: ``"lbfgs"`` (default) or ``"adam"``; ``max_steps``: iterations per
     start; ``tol``: stop a start when the gradient norm of the per-point objective falls
     below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
     ``restart_scale``: std of the log-space perturbation of the other starts;
@@ -53,6 +58,7 @@ class FitConfig:
     """
 
     optimizer: str = static_field(default="lbfgs")
+    objective: str = static_field(default="lml")
     max_steps: int = static_field(default=200)
     learning_rate: float = static_field(default=0.05)
     tol: float = static_field(default=1e-5)
@@ -71,8 +77,9 @@ class FitConfig:
 
 @dataclass
 class FitInfo:
-    """``lml [E]``: log marginal likelihood of the returned parameters; ``objective [R, E]``
-    or ``[R]``: final objective (negative LML per point, plus penalties) of every start;
+    """``lml [E]``: log marginal likelihood of the returned parameters (whatever the
+    objective); ``objective [R, E]`` or ``[R]``: final objective (negative LML or LOO per
+    point, plus penalties) of every start;
     ``steps``: iterations used by every start."""
 
     lml: jnp.ndarray
@@ -165,7 +172,8 @@ def _minimise(objective, p0, config: FitConfig):
 @full_precision
 def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
         jitter: float | None = None, warm: GPParams | None = None) -> tuple[GPParams, FitInfo]:
-    """Fit ``params`` to ``data`` by maximising the log marginal likelihood.
+    """Fit ``params`` to ``data`` by maximising the log marginal likelihood (or, with
+    ``config.objective == "loo"``, the leave-one-out log predictive probability).
 
     ``key`` draws the restart perturbations. ``warm`` (e.g. the previous fit) replaces the
     last start when ``restarts >= 2``: restarts stay anchored at ``params`` while the
@@ -173,6 +181,9 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
     output when outputs are independent) and a :class:`FitInfo`. Pure and jittable
     (``config`` is static); vmap it over keys for replicates.
     """
+    if config.objective not in ("lml", "loo"):
+        raise ValueError(f"unknown objective {config.objective!r}; use 'lml' or 'loo'")
+    score = _lml_outputs if config.objective == "lml" else _loo_outputs
     dtype = data.X.dtype
     jitter = _jitter(jitter, dtype)
     X, mask = _masked_inputs(data)
@@ -191,8 +202,7 @@ def fit(key, params: GPParams, data: GPData, config: FitConfig = FitConfig(),
             if not config.fit_mean:
                 p = GPParams(p.kernel, jax.lax.stop_gradient(p.mean), p.log_noise)
             R = jnp.where(mask[:, None], Ysub - p.mean.trainable(X, Ysub.shape[1]), 0.0)
-            lml = _lml_outputs(p, X, R, mask, data.count, jitter)
-            val = -jnp.sum(lml)
+            val = -jnp.sum(score(p, X, R, mask, data.count, jitter))
             if config.penalty:
                 val = val + pilco_penalty(p, x_std, config.penalty_power, config.ls_ratio,
                                           config.snr)

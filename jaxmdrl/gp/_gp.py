@@ -169,6 +169,75 @@ def _lml_outputs(params: GPParams, X, R, mask, count, jitter):
     return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
 
 
+def _loo_value(Linv, r, n):
+    """Leave-one-out log predictive probability (R&W eqs. 5.10-5.12) and what its
+    gradient needs: ``A = K^-1``, ``alpha = A r``, ``a = diag A``. Padded rows (identity
+    in K, zero residual) have ``a = 1``, ``alpha = 0`` and add nothing."""
+    A = Linv.T @ Linv
+    alpha = A @ r
+    a = jnp.diagonal(A)
+    val = jnp.sum(0.5 * jnp.log(a) - 0.5 * alpha * alpha / a) - 0.5 * n * math.log(2.0 * math.pi)
+    return val, (A, alpha, a)
+
+
+@jax.custom_vjp
+@full_precision
+def _loo_gram(K, r, n):
+    """Sum over points of ``log p(y_i | X, y_-i)`` from ``K [C, C]``, ``r [C]``."""
+    _, Linv = _factor(K)
+    return _loo_value(Linv, r, n)[0]
+
+
+@full_precision
+def _loo_gram_fwd(K, r, n):
+    _, Linv = _factor(K)
+    val, res = _loo_value(Linv, r, n)
+    return val, res + (n,)
+
+
+@full_precision
+def _loo_gram_bwd(res, g):
+    # L = sum_i 1/2 log a_i - alpha_i^2 / (2 a_i); with dA = -A dK A, d alpha = A dr - A dK alpha:
+    # dL/dK = -A diag(c) A + (A beta) alpha^T, dL/dr = -A beta, where beta = alpha / a and
+    # c = 1/(2a) + alpha^2 / (2 a^2) (the matrix form of R&W eq. 5.13).
+    A, alpha, a, n = res
+    beta = alpha / a
+    c = 0.5 / a + 0.5 * beta * beta
+    Abeta = A @ beta
+    dK = g * (jnp.outer(Abeta, alpha) - (A * c[None, :]) @ A)
+    dK = jnp.where(jnp.isfinite(dK), dK, 0.0)
+    return dK, -g * Abeta, jnp.zeros_like(n)
+
+
+_loo_gram.defvjp(_loo_gram_fwd, _loo_gram_bwd)
+
+
+def _loo_outputs(params: GPParams, X, R, mask, count, jitter):
+    """Per-output leave-one-out log predictive probability ``[E]`` for residuals ``R``."""
+    n = count.astype(X.dtype)
+
+    def one(kernel, log_noise, r):
+        return _loo_gram(_gram(kernel, log_noise, X, mask, jitter), r, n)
+
+    return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
+
+
+@functools.partial(jax.jit, static_argnames=("jitter",))
+@full_precision
+def loo_log_predictive(params: GPParams, data: GPData, jitter: float | None = None):
+    """Leave-one-out cross-validation: ``sum_i log p(y_i | X, y_-i, params)`` for each
+    output, ``[E]`` (R&W eqs. 5.10-5.12: ``mu_i = y_i - [K^-1 y]_i / [K^-1]_ii``,
+    ``s2_i = 1 / [K^-1]_ii``, all points from one factorisation; the predictive includes
+    the observation noise). Limbo's ``compute_log_loo_cv``; ``gp.fit`` maximises it with
+    ``FitConfig(objective="loo")``. Differentiable in ``params`` with an analytic
+    reverse-mode rule (the matrix form of R&W eq. 5.13).
+    """
+    jitter = _jitter(jitter, data.X.dtype)
+    X, mask = _masked_inputs(data)
+    R = _residuals(params, X, data.Y, mask, data_mean(data))
+    return _loo_outputs(params, X, R, mask, data.count, jitter)
+
+
 @functools.partial(jax.jit, static_argnames=("jitter",))
 @full_precision
 def log_marginal_likelihood(params: GPParams, data: GPData, jitter: float | None = None):

@@ -7,7 +7,7 @@ its leaves a leading axis) and passed through ``jit`` like any array pytree.
 
 Shapes: ``X1 [N, D]``, ``X2 [M, D]`` -> ``K [N, M]``; ``diag(X) [N]``.
 Formulas follow Rasmussen & Williams (2006), *Gaussian Processes for Machine Learning*,
-eq. 4.9 (squared exponential) and eq. 4.17 (Matérn, nu = 5/2), with one length-scale
+eq. 4.9 (squared exponential) and eq. 4.17 (Matérn, nu = 5/2 and 3/2), with one length-scale
 per input dimension (ARD, R&W eq. 5.2).
 """
 
@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jaxmdrl.utils import dataclass, full_precision
 
 _SQRT5 = 5.0 ** 0.5
+_SQRT3 = 3.0 ** 0.5
 
 
 class Kernel:
@@ -106,6 +107,35 @@ class Matern52ARD(Kernel):
         r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
         return jnp.exp(self.log_variance) * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r2) * jnp.exp(
             -_SQRT5 * r)
+
+    def diag(self, X):
+        return jnp.broadcast_to(jnp.exp(self.log_variance), X.shape[:1]).astype(X.dtype)
+
+    def stationary_parts(self) -> list:
+        return [(self.log_lengthscale, self.log_variance)]
+
+
+@dataclass
+class Matern32ARD(Kernel):
+    """Matérn nu=3/2 with ARD: ``s2 * (1 + sqrt3 r) exp(-sqrt3 r)``,
+    ``r^2 = sum_d ((x_d - x'_d) / l_d)^2``. R&W eq. 4.17. Leaves as :class:`SquaredExpARD`.
+    Once differentiable sample paths (rougher than Matérn 5/2); Limbo's ``MaternThreeHalves``.
+    """
+
+    log_lengthscale: jnp.ndarray
+    log_variance: jnp.ndarray
+
+    @classmethod
+    def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "Matern32ARD":
+        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
+        return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
+
+    def __call__(self, X1, X2):
+        # the same barrier and double-where as Matern52ARD (see there)
+        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
+        pos = r2 > 0
+        r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+        return jnp.exp(self.log_variance) * (1.0 + _SQRT3 * r) * jnp.exp(-_SQRT3 * r)
 
     def diag(self, X):
         return jnp.broadcast_to(jnp.exp(self.log_variance), X.shape[:1]).astype(X.dtype)
