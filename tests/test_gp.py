@@ -544,6 +544,43 @@ def test_fit_loo_reaches_scipy_optimum(x64, allow_key_reuse):
         fit(jax.random.key(2), params, data, gp.FitConfig(objective="cv"))
 
 
+def test_posterior_and_bo_state_save_and_load_with_flax_serialization(tmp_path):
+    """Limbo's GP serialisation is flax.serialization here (every GP object is a flax
+    struct): a posterior written to a file and read into a template of the same
+    structure predicts bit for bit, and so does a point appended after loading."""
+    import flax.serialization
+
+    rng = np.random.default_rng(12)
+    X, y = rng.uniform(size=(10, 2)), rng.normal(size=10)
+    make = lambda: gp.init_params(gp.Matern52ARD.create(2, 0.3), gp.ConstantMean.create(1), 1)  # noqa
+    post = gp.condition(make(), gp.data_from_arrays(X, y, capacity=16))
+    path = tmp_path / "gp.msgpack"
+    path.write_bytes(flax.serialization.to_bytes(post))
+    template = gp.condition(make(), gp.data_init(16, 2, 1))
+    loaded = flax.serialization.from_bytes(template, path.read_bytes())
+    Xs = jnp.asarray(rng.uniform(size=(5, 2)))
+    for a, b in zip(gp.predict(post, Xs), gp.predict(loaded, Xs)):
+        np.testing.assert_array_equal(a, b)
+    x_new, y_new = jnp.asarray([0.5, 0.5]), jnp.asarray([0.2])
+    np.testing.assert_array_equal(gp.predict(gp.append(post, x_new, y_new), Xs)[0],
+                                  gp.predict(gp.append(loaded, x_new, y_new), Xs)[0])
+    assert int(loaded.data.count) == 10
+    # a BO run stopped after 6 trials and resumed from the file continues identically
+    from jaxmdrl import bo
+
+    space = bo.Box(jnp.zeros(2), jnp.ones(2))
+    config = bo.BOConfig(max_trials=8, num_init=3, num_samples=64, num_starts=2, steps=5)
+    step = jax.jit(lambda k, s: bo.bo_step(k, s, bo.branin, space, config)[0])
+    state = bo.bo_init(make(), space, config)
+    for i in range(6):
+        state = step(jax.random.key(i), state)
+    path.write_bytes(flax.serialization.to_bytes(state))
+    resumed = flax.serialization.from_bytes(bo.bo_init(make(), space, config), path.read_bytes())
+    for a, b in zip(jax.tree.leaves(step(jax.random.key(6), state)),
+                    jax.tree.leaves(step(jax.random.key(6), resumed))):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.x64
 def test_tril_inverse_matches_numpy_for_every_padding(x64):
     """The blocked triangular inverse (padded to b 2^k, base blocks b <= 8) equals

@@ -19,6 +19,9 @@ Typical use::
 Kernels (leaves are log hyper-parameters): :class:`SquaredExpARD`, :class:`Matern52ARD`,
 :class:`Matern32ARD`,
 :class:`ConstantKernel`, sums and products (``k1 + k2``, ``k1 * k2``).
+Saving and loading: every object is a ``flax.struct`` dataclass, so
+``flax.serialization.to_bytes(post)`` and ``from_bytes(template, blob)`` (a template of the
+same kernel, mean and capacity) store and restore a posterior or a BO state exactly.
 Means: :class:`ZeroMean`, :class:`ConstantMean` (fitted), :class:`DataMean`,
 :class:`FunctionMean` (``m(x)``), :class:`ParametricMean` (``m(x, phi)``, ``phi`` fitted
 jointly with the kernels of all outputs).
