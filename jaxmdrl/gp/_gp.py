@@ -159,14 +159,18 @@ def _lml_gram_bwd(res, g):
 _lml_gram.defvjp(_lml_gram_fwd, _lml_gram_bwd)
 
 
-def _lml_outputs(params: GPParams, X, R, mask, count, jitter):
-    """Per-output log marginal likelihood ``[E]`` for residuals ``R [C, E]``."""
+def _per_output(score_gram, params: GPParams, X, R, mask, count, jitter):
+    """``score_gram(K, r, n)`` of every output ``[E]`` for residuals ``R [C, E]``."""
     n = count.astype(X.dtype)
 
     def one(kernel, log_noise, r):
-        return _lml_gram(_gram(kernel, log_noise, X, mask, jitter), r, n)
+        return score_gram(_gram(kernel, log_noise, X, mask, jitter), r, n)
 
     return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
+
+
+# per-output log marginal likelihood [E]
+_lml_outputs = functools.partial(_per_output, _lml_gram)
 
 
 def _loo_value(Linv, r, n):
@@ -212,14 +216,8 @@ def _loo_gram_bwd(res, g):
 _loo_gram.defvjp(_loo_gram_fwd, _loo_gram_bwd)
 
 
-def _loo_outputs(params: GPParams, X, R, mask, count, jitter):
-    """Per-output leave-one-out log predictive probability ``[E]`` for residuals ``R``."""
-    n = count.astype(X.dtype)
-
-    def one(kernel, log_noise, r):
-        return _loo_gram(_gram(kernel, log_noise, X, mask, jitter), r, n)
-
-    return jax.vmap(one, in_axes=(0, 0, 1))(params.kernel, params.log_noise, R)
+# per-output leave-one-out log predictive probability [E]
+_loo_outputs = functools.partial(_per_output, _loo_gram)
 
 
 @functools.partial(jax.jit, static_argnames=("jitter",))

@@ -53,25 +53,15 @@ def _scaled_sqdist(log_lengthscale, X1, X2):
     return jnp.maximum(d2, 0.0)
 
 
-@dataclass
-class SquaredExpARD(Kernel):
-    """Squared exponential with ARD: ``s2 * exp(-0.5 * sum_d ((x_d - x'_d) / l_d)^2)``.
-
-    Leaves: ``log_lengthscale [D]`` (log l_d, same units as x), ``log_variance []``
-    (log s2, the signal variance, in squared output units). R&W eq. 4.9 / 5.2.
-    """
-
-    log_lengthscale: jnp.ndarray
-    log_variance: jnp.ndarray
+class _StationaryARD(Kernel):
+    """What the ARD kernels share: leaves ``log_lengthscale [D]`` (log l_d, same units as
+    x) and ``log_variance []`` (log s2, the signal variance, in squared output units);
+    ``k(x, x) = s2``; ``create`` from length-scales and variance in natural units."""
 
     @classmethod
-    def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "SquaredExpARD":
+    def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None):
         ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
         return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
-
-    def __call__(self, X1, X2):
-        d2 = _scaled_sqdist(self.log_lengthscale, X1, X2)
-        return jnp.exp(self.log_variance - 0.5 * d2)
 
     def diag(self, X):
         return jnp.broadcast_to(jnp.exp(self.log_variance), X.shape[:1]).astype(X.dtype)
@@ -79,9 +69,38 @@ class SquaredExpARD(Kernel):
     def stationary_parts(self) -> list:
         return [(self.log_lengthscale, self.log_variance)]
 
+    def _distance(self, X1, X2):
+        """``(r, r^2)`` of the scaled distance, ``[N, M]`` each, for the Matérn kernels.
+
+        The barrier makes every use read the same r2. Without it XLA may recompute r2
+        inside each fusion that needs it, and the cancelling |a|^2 + |b|^2 - 2 a.b then
+        comes out 0 in one fusion and ~1e-7 in another (seen on a CPU, under jit of a
+        gradient): the Matérn 5/2 polynomial saw r ~ 1e-3 where exp(-sqrt5 r) saw r = 0,
+        so k(x, x) was 1.002 s2 and the length-scale gradient of the log likelihood
+        -1,728 instead of 0.72, and a fit stopped where it started. The double-where:
+        r = sqrt(r2) has an infinite derivative at 0, k(r) does not.
+        """
+        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
+        pos = r2 > 0
+        return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0), r2
+
 
 @dataclass
-class Matern52ARD(Kernel):
+class SquaredExpARD(_StationaryARD):
+    """Squared exponential with ARD: ``s2 * exp(-0.5 * sum_d ((x_d - x'_d) / l_d)^2)``.
+    R&W eq. 4.9 / 5.2; leaves and ``create`` as :class:`_StationaryARD`.
+    """
+
+    log_lengthscale: jnp.ndarray
+    log_variance: jnp.ndarray
+
+    def __call__(self, X1, X2):
+        d2 = _scaled_sqdist(self.log_lengthscale, X1, X2)
+        return jnp.exp(self.log_variance - 0.5 * d2)
+
+
+@dataclass
+class Matern52ARD(_StationaryARD):
     """Matérn nu=5/2 with ARD: ``s2 * (1 + sqrt5 r + 5/3 r^2) exp(-sqrt5 r)``,
     ``r^2 = sum_d ((x_d - x'_d) / l_d)^2``. R&W eq. 4.17. Leaves as :class:`SquaredExpARD`.
     """
@@ -89,34 +108,14 @@ class Matern52ARD(Kernel):
     log_lengthscale: jnp.ndarray
     log_variance: jnp.ndarray
 
-    @classmethod
-    def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "Matern52ARD":
-        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
-        return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
-
     def __call__(self, X1, X2):
-        # The barrier makes every use below read the same r2. Without it XLA may recompute
-        # r2 inside each fusion that needs it, and the cancelling |a|^2 + |b|^2 - 2 a.b
-        # then comes out 0 in one fusion and ~1e-7 in another (seen on a CPU, under jit of
-        # a gradient): the polynomial saw r ~ 1e-3 where exp(-sqrt5 r) saw r = 0, so
-        # k(x, x) was 1.002 s2 and the length-scale gradient of the log likelihood -1,728
-        # instead of 0.72, and a fit stopped where it started.
-        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
-        # double-where: r = sqrt(r2) has an infinite derivative at 0, k(r) does not.
-        pos = r2 > 0
-        r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+        r, r2 = self._distance(X1, X2)
         return jnp.exp(self.log_variance) * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r2) * jnp.exp(
             -_SQRT5 * r)
 
-    def diag(self, X):
-        return jnp.broadcast_to(jnp.exp(self.log_variance), X.shape[:1]).astype(X.dtype)
-
-    def stationary_parts(self) -> list:
-        return [(self.log_lengthscale, self.log_variance)]
-
 
 @dataclass
-class Matern32ARD(Kernel):
+class Matern32ARD(_StationaryARD):
     """Matérn nu=3/2 with ARD: ``s2 * (1 + sqrt3 r) exp(-sqrt3 r)``,
     ``r^2 = sum_d ((x_d - x'_d) / l_d)^2``. R&W eq. 4.17. Leaves as :class:`SquaredExpARD`.
     Once differentiable sample paths (rougher than Matérn 5/2); Limbo's ``MaternThreeHalves``.
@@ -125,23 +124,9 @@ class Matern32ARD(Kernel):
     log_lengthscale: jnp.ndarray
     log_variance: jnp.ndarray
 
-    @classmethod
-    def create(cls, dim: int, lengthscale=1.0, variance=1.0, dtype=None) -> "Matern32ARD":
-        ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype=dtype or jnp.zeros(()).dtype), (dim,))
-        return cls(jnp.log(ls), jnp.log(jnp.asarray(variance, dtype=ls.dtype)))
-
     def __call__(self, X1, X2):
-        # the same barrier and double-where as Matern52ARD (see there)
-        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
-        pos = r2 > 0
-        r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+        r, _ = self._distance(X1, X2)
         return jnp.exp(self.log_variance) * (1.0 + _SQRT3 * r) * jnp.exp(-_SQRT3 * r)
-
-    def diag(self, X):
-        return jnp.broadcast_to(jnp.exp(self.log_variance), X.shape[:1]).astype(X.dtype)
-
-    def stationary_parts(self) -> list:
-        return [(self.log_lengthscale, self.log_variance)]
 
 
 @dataclass
