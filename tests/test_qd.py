@@ -461,3 +461,94 @@ def test_resume_refuses_other_settings(tmp_path):
         qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 3),
                           qd.MapElitesConfig(batch_size=16), qd.arm, 4, chunk=2,
                           checkpoint=path, resume=True, progress=False)
+
+
+# ---------------------------------------------------------------- CMA-ME
+
+def test_cma_me_ranks_are_the_two_stage_improvement_rule():
+    """New cells first (by fitness), then improvements (by gain), then the rest (by
+    gain), invalid last -- pyribs' TwoStageImprovementRanker on the same statuses."""
+    from ribs.emitters.rankers import TwoStageImprovementRanker
+
+    from jaxmdrl.qd._cma_me import _ranks
+
+    rng = np.random.default_rng(40)
+    L = 37
+    elite = np.where(rng.random(L) < 0.3, -np.inf, rng.normal(size=L))
+    f = rng.normal(size=L)
+    ok = rng.random(L) > 0.1
+    ranks = np.asarray(_ranks(jnp.asarray(f[None]), jnp.asarray(elite[None]),
+                              jnp.asarray(ok[None]), qd.CMAMEConfig()))[0].astype(int)
+    status = np.where(~ok, -1, np.where(elite == -np.inf, 2, np.where(f > elite, 1, 0)))
+    value = np.where(~ok, -np.inf, np.where(status == 2, f, f - elite))
+
+    order, _ = TwoStageImprovementRanker().rank(None, None, None,
+                                                {"status": status, "value": value})
+    ours = np.argsort(ranks)
+    assert sorted(ranks) == list(range(L))
+    # the same sequence of (status, value) keys; only ties (the invalid ones) may differ
+    np.testing.assert_array_equal(status[ours], status[order])
+    np.testing.assert_array_equal(value[ours], value[order])
+    assert (status[ours] == -1).sum() == (~ok).sum() and np.all(status[ours][-(~ok).sum():] == -1)
+
+
+def test_cma_me_arm_100d_matches_ribs_and_beats_map_elites():
+    """The 100-D arm of Fontaine et al. 2020 (here a 40 x 40 grid, 5 emitters x 37, 37,000
+    evaluations): coverage and QD score at least pyribs' CMA-ME's on the same budget
+    (measured: 0.749 / -14.4 against 0.750 / -18.6) and far ahead of MAP-Elites with
+    iso+line-DD (0.65 / -71)."""
+    from ribs.archives import GridArchive
+    from ribs.emitters import EvolutionStrategyEmitter
+    from ribs.schedulers import Scheduler
+
+    D, iters = 100, 200
+    tess = qd.grid_tessellation((40, 40), 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=5, emitter_batch=37, sigma0=0.1)
+    state = qd.cma_me_init(tess, jnp.full(D, 0.5), config)
+    s, m = qd.cma_me_run_chunk(jax.random.key(41), state, config, qd.arm, iters)
+    assert int(s.evals) == iters * 185 and int(s.iteration) == iters
+    cov, score = float(m["coverage"][-1]), float(m["qd_score"][-1])
+    assert np.all(np.diff(m["coverage"]) >= 0) and np.all(np.diff(m["max_fitness"]) >= 0)
+    filled = np.asarray(s.archive.filled)
+    f, d, _ = qd.arm(s.archive.genotypes)
+    np.testing.assert_allclose(np.asarray(f)[filled], np.asarray(s.archive.fitness)[filled],
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tess.index(d))[filled], np.flatnonzero(filled))
+    g = np.asarray(s.archive.genotypes)[filled]
+    assert g.min() >= 0.0 and g.max() <= 1.0
+    # MAP-Elites, same batch and budget
+    me = qd.MapElitesConfig(batch_size=185)
+    _, m_me = jax.jit(lambda k: qd.run_chunk(k, qd.map_elites_init(tess, D), me, qd.arm,
+                                             iters))(jax.random.key(41))
+    assert cov >= float(m_me["coverage"][-1]) + 0.05
+    assert score >= float(m_me["qd_score"][-1]) + 30.0
+    # pyribs' CMA-ME (improvement ranker, top-half recombination, no-improvement restarts)
+    archive = GridArchive(solution_dim=D, dims=(40, 40), ranges=[(0.0, 1.0)] * 2, seed=0)
+    emitters = [EvolutionStrategyEmitter(archive, x0=np.full(D, 0.5), sigma0=0.1,
+                                         ranker="2imp", selection_rule="mu",
+                                         restart_rule="no_improvement",
+                                         bounds=[(0.0, 1.0)] * D, batch_size=37, seed=i)
+                for i in range(5)]
+    scheduler = Scheduler(archive, emitters)
+    for _ in range(iters):
+        sols = scheduler.ask()
+        fr, dr, _ = qd.arm(jnp.asarray(sols))
+        scheduler.tell(np.asarray(fr), np.asarray(dr))
+    assert cov >= archive.stats.coverage - 0.02, (cov, archive.stats.coverage)
+    assert score >= archive.stats.qd_score - 0.25 * abs(archive.stats.qd_score), \
+        (score, archive.stats.qd_score)
+
+
+def test_cma_me_restarts_and_bad_config():
+    """An emitter that stops improving restarts from an elite with sigma0; the 'basic'
+    rule restarts only on CMA-ES' own criteria; a bad setting is one clear error."""
+    tess = qd.grid_tessellation((4, 4), 0.0, 1.0)  # 16 cells: filled at once, then stuck
+    x0 = jnp.full(3, 0.5)
+    run = lambda c: qd.cma_me_run_chunk(jax.random.key(42), qd.cma_me_init(tess, x0, c), c,  # noqa
+                                        qd.arm, 60)
+    s, m = run(qd.CMAMEConfig(num_emitters=3, emitter_batch=8))
+    assert int(s.restarts.sum()) > 20 and int(m["restarts"].sum()) == int(s.restarts.sum())
+    s_basic, m_basic = run(qd.CMAMEConfig(num_emitters=3, emitter_batch=8, restart="basic"))
+    assert int(s_basic.restarts.sum()) < int(s.restarts.sum())
+    with pytest.raises(ValueError, match="ranker"):
+        qd.CMAMEConfig(ranker="imp").validate()

@@ -10,6 +10,10 @@
 - Algorithm: :class:`MapElitesConfig`, :class:`MapElitesState`, :func:`map_elites_init`,
   :func:`ask`, :func:`tell`, :func:`step` (a ``lax.scan`` body), :func:`run_chunk`,
   :func:`make_run_chunk`.
+- CMA-ME (Fontaine et al. 2020): :class:`CMAMEConfig`, :class:`CMAMEState`,
+  :func:`cma_me_init`, :func:`cma_me_ask`, :func:`cma_me_tell`, :func:`cma_me_step`,
+  :func:`cma_me_run_chunk`: E CMA-ES emitters (improvement or optimizing ranking) over the
+  same archives.
 - Driver: :func:`run_map_elites` (chunks, progress bar, atomic checkpoints, bit-for-bit
   resume, host-side evaluation), :func:`save_archive`, :func:`load_archive`.
 - Test function: :func:`arm` (planar arm).
@@ -18,6 +22,8 @@
 from jaxmdrl.qd._archive import (CVTTessellation, GridTessellation, MapElitesArchive,
                                  archive_init, archive_insert, archive_metrics,
                                  cvt_tessellation, grid_tessellation)
+from jaxmdrl.qd._cma_me import (CMAMEConfig, CMAMEState, cma_me_ask, cma_me_init,
+                                cma_me_run_chunk, cma_me_step, cma_me_tell)
 from jaxmdrl.qd._driver import MapElitesResult, load_archive, run_map_elites, save_archive
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     map_elites_init, run_chunk, step, tell)

@@ -1,0 +1,204 @@
+"""CMA-ME: MAP-Elites whose candidates come from a set of CMA-ES emitters.
+
+Fontaine, Togelius, Nikolaidis & Hoover, "Covariance Matrix Adaptation for the Rapid
+Illumination of Behavior Space", GECCO 2020. Each of E emitters is a CMA-ES
+(:mod:`jaxmdrl.cmaes`) that samples lam candidates per iteration; the archive is the
+same fixed-capacity grid / CVT archive as MAP-Elites'. What an emitter learns from is
+its candidates' effect on the archive, not their fitness:
+
+- ``ranker="improvement"`` (the paper's improvement emitter; pyribs' ``"2imp"``):
+  candidates that found an empty cell come first, ordered by fitness; then those that
+  beat their cell's elite, by the gain ``f - f_elite``; then the rest, by the same
+  (negative) gain; invalid candidates last.
+- ``ranker="optimizing"`` (the paper's optimizing emitter): by fitness alone.
+
+The CMA-ES update sees only these ranks (rank-based weights, the top half recombined).
+An emitter restarts from a uniformly chosen elite with step size ``sigma0`` when none of
+its candidates found an empty cell or beat its cell's elite as the archive stood before
+the batch (``restart="no_improvement"``, the paper's rule; several candidates may beat one
+elite, only the best of them is kept) or when one of CMA-ES' own stopping criteria fires
+(both rules; ``"basic"``: only those).
+
+Glossary: E emitters, L candidates per emitter (lam), B = E L batch, D genotype dims.
+Everything is pure: ``cma_me_init``, ``cma_me_ask``, ``cma_me_tell``, ``cma_me_step``
+(a ``lax.scan`` body) and ``cma_me_run_chunk`` (K iterations in one compiled call);
+``vmap`` over keys runs replicates.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxmdrl import cmaes
+from jaxmdrl.qd._archive import MapElitesArchive, archive_init, archive_insert, archive_metrics
+from jaxmdrl.qd._variation import select_uniform
+from jaxmdrl.utils import check, dataclass, static_field
+
+
+@dataclass
+class CMAMEConfig:
+    """Static configuration (changing any field recompiles).
+
+    num_emitters: E. emitter_batch: L, candidates per emitter per iteration (CMA-ES
+    lambda; the paper: 37). sigma0: initial / restart step size (genotype units). low,
+    high: genotype box (CMA-ES' smooth bound transformation keeps candidates inside).
+    ranker: ``"improvement"`` or ``"optimizing"``. restart: ``"no_improvement"`` (the
+    paper's) or ``"basic"`` (only CMA-ES' stopping criteria; pyribs' names). qd_offset: as
+    :class:`MapElitesConfig`.
+    """
+
+    num_emitters: int = static_field(default=5)
+    emitter_batch: int = static_field(default=37)
+    sigma0: float = static_field(default=0.1)
+    low: float = static_field(default=0.0)
+    high: float = static_field(default=1.0)
+    ranker: str = static_field(default="improvement")
+    restart: str = static_field(default="no_improvement")
+    qd_offset: float = static_field(default=0.0)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_emitters * self.emitter_batch
+
+    def validate(self) -> "CMAMEConfig":
+        check(self.num_emitters >= 1, f"num_emitters must be >= 1, got {self.num_emitters}")
+        check(self.emitter_batch >= 2, f"emitter_batch must be >= 2, got {self.emitter_batch}")
+        check(self.sigma0 > 0, f"sigma0 must be > 0, got {self.sigma0}")
+        check(self.high > self.low, f"need high > low, got {self.low}, {self.high}")
+        check(self.ranker in ("improvement", "optimizing"),
+              f"ranker must be 'improvement' or 'optimizing', got {self.ranker!r}")
+        check(self.restart in ("no_improvement", "basic"),
+              f"restart must be 'no_improvement' or 'basic', got {self.restart!r}")
+        return self
+
+
+def _es_config(config: CMAMEConfig, dim: int) -> cmaes.CMAESConfig:
+    # The emitters' "fitness" is a rank, so the criteria that watch f values (tolfun,
+    # tolfunhist, stagnation) would fire on ranks that never change; they are off. The
+    # ones on the distribution itself (tolx, condition, no effect, maxiter) stay.
+    # Plain (not active) CMA-ES, as in the paper and pyribs: negative weights on the worst
+    # ranks push an emitter away from the candidates that merely failed to improve their
+    # cells; measured on the 10-D arm (40 x 40 grid, 5 x 37 per iteration, 61,050
+    # evaluations, 2 seeds) active weights gave QD scores of -73.6 / -71.1, plain ones
+    # -65.3 / -62.4 (pyribs' CMA-ME: -57.9 / -59.3, with 1 % less coverage).
+    return cmaes.CMAESConfig(dim=dim, popsize=config.emitter_batch, restarts="none",
+                             active=False, stagnation=False, tolfun=-1.0, tolfunhist=-1.0)
+
+
+@dataclass
+class CMAMEState:
+    """archive; emitters (a :class:`jaxmdrl.cmaes.CMAESState` with leaves ``[E, ...]``);
+    iteration, evals (int32); restarts ``[E]`` int32 (restarts of each emitter so far)."""
+
+    archive: MapElitesArchive
+    emitters: cmaes.CMAESState
+    iteration: jax.Array
+    evals: jax.Array
+    restarts: jax.Array
+
+
+def _fresh_emitters(x0, config: CMAMEConfig):
+    """E CMA-ES states, one per row of ``x0 [E, D]``, C = I, sigma = sigma0."""
+    es = _es_config(config, x0.shape[-1])
+    return jax.vmap(lambda x: cmaes.init(x, config.sigma0, es, config.low, config.high))(x0)
+
+
+def cma_me_init(tessellation, x0, config: CMAMEConfig) -> CMAMEState:
+    """An empty archive over ``tessellation`` and E emitters centred on ``x0 [D]``
+    (inside the box)."""
+    config = config.validate()
+    x0 = jnp.asarray(x0)
+    check(x0.ndim == 1, f"x0 must be one genotype [D], got shape {tuple(x0.shape)}")
+    archive = archive_init(tessellation, x0.shape[0], x0.dtype)
+    emitters = _fresh_emitters(jnp.broadcast_to(x0, (config.num_emitters,) + x0.shape), config)
+    zero = jnp.zeros((), jnp.int32)
+    return CMAMEState(archive, emitters, zero, zero,
+                      jnp.zeros((config.num_emitters,), jnp.int32))
+
+
+def cma_me_ask(key: jax.Array, state: CMAMEState, config: CMAMEConfig):
+    """``(genotypes [B, D], state)``: L candidates from each emitter, emitter-major."""
+    es = _es_config(config, state.archive.genotypes.shape[-1])
+    keys = jax.random.split(key, config.num_emitters)
+    X, emitters = jax.vmap(lambda k, s: cmaes.ask(k, s, es))(keys, state.emitters)
+    return X.reshape(-1, X.shape[-1]), state.replace(emitters=emitters)
+
+
+def _ranks(fitness, elite, ok, config: CMAMEConfig):
+    """CMA-ES 'fitness' of each candidate ``[E, L]``: its rank, 0 = best (minimised)."""
+    if config.ranker == "optimizing":
+        stage = jnp.where(ok, 0, 1)
+        value = jnp.where(ok, fitness, -jnp.inf)
+    else:
+        new = ok & (elite == -jnp.inf)
+        better = ok & ~new & (fitness > elite)
+        stage = jnp.where(new, 0, jnp.where(better, 1, jnp.where(ok, 2, 3)))
+        value = jnp.where(new, fitness, jnp.where(ok, fitness - elite, -jnp.inf))
+    # lexicographic: stage ascending, then value descending (the last key is the primary)
+    order = jax.vmap(lambda v, s: jnp.lexsort((-v, s)))(value, stage)
+    L = fitness.shape[-1]
+    ranks = jax.vmap(lambda o: jnp.zeros(L, jnp.int32).at[o].set(jnp.arange(L, dtype=jnp.int32)))(
+        order)
+    return ranks.astype(fitness.dtype)
+
+
+def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness: jax.Array,
+                descriptors: jax.Array, valid: jax.Array | None, config: CMAMEConfig):
+    """Insert the evaluated batch, update every emitter from its candidates' ranks and
+    restart the emitters that are due; returns ``(state, metrics)`` (coverage, qd_score,
+    max_fitness, inserted, restarts: emitters restarted this iteration)."""
+    E, L = config.num_emitters, config.emitter_batch
+    archive = state.archive
+    fitness = fitness.astype(archive.fitness.dtype)
+    ok = jnp.isfinite(fitness) & jnp.all(jnp.isfinite(descriptors), axis=-1)
+    if valid is not None:
+        ok = ok & valid.astype(bool)
+    cell = archive.tessellation.index(descriptors)
+    elite = jnp.where(ok, archive.fitness[jnp.clip(cell, 0, archive.num_cells - 1)], -jnp.inf)
+    new_archive, inserted = archive_insert(archive, genotypes, fitness, descriptors, ok)
+    improves = (ok & (fitness > elite)).reshape(E, L)  # new cell or better than its elite
+    ranks = _ranks(fitness.reshape(E, L), elite.reshape(E, L), ok.reshape(E, L), config)
+    es = _es_config(config, genotypes.shape[-1])
+    emitters = jax.vmap(lambda s, r: cmaes.tell(s, r, es))(state.emitters, ranks)
+    due = emitters.stop != 0
+    if config.restart == "no_improvement":
+        due = due | ~jnp.any(improves, axis=1)
+    parents = select_uniform(key, new_archive.filled, (E,))
+    x0 = jnp.where(jnp.any(new_archive.filled), new_archive.genotypes[parents],
+                   state.emitters.x0)
+    fresh = _fresh_emitters(x0, config)
+    emitters = jax.tree.map(
+        lambda a, b: jnp.where(due.reshape((E,) + (1,) * (a.ndim - 1)), a, b), fresh, emitters)
+    metrics = archive_metrics(new_archive, config.qd_offset)
+    metrics["inserted"] = jnp.sum(inserted.astype(jnp.int32))
+    metrics["restarts"] = jnp.sum(due.astype(jnp.int32))
+    new = CMAMEState(new_archive, emitters, state.iteration + 1,
+                     state.evals + jnp.int32(genotypes.shape[0]),
+                     state.restarts + due.astype(jnp.int32))
+    return new, metrics
+
+
+def cma_me_step(state: CMAMEState, key: jax.Array, config: CMAMEConfig, evaluate):
+    """One iteration, ``(state, key) -> (state, metrics)``."""
+    key_ask, key_tell = jax.random.split(key)
+    genotypes, state = cma_me_ask(key_ask, state, config)
+    fitness, descriptors, valid = evaluate(genotypes)
+    return cma_me_tell(key_tell, state, genotypes, fitness, descriptors, valid, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "evaluate", "num_iterations"))
+def cma_me_run_chunk(key: jax.Array, state: CMAMEState, config: CMAMEConfig, evaluate,
+                     num_iterations: int):
+    """``num_iterations`` (K) iterations as one ``lax.scan``; metrics stacked ``[K]``.
+    Iteration i uses ``sub`` of ``key, sub = split(key)``, as :func:`run_chunk`."""
+    def body(carry, _):
+        state, key = carry
+        key, key_step = jax.random.split(key)
+        state, metrics = cma_me_step(state, key_step, config, evaluate)
+        return (state, key), metrics
+
+    (state, _), metrics = jax.lax.scan(body, (state, key), None, length=num_iterations)
+    return state, metrics
