@@ -5,7 +5,9 @@ Arm task (same for all three libraries): D = 10 joints, genotypes in [0, 1], fit
 -var(angles), descriptor = end effector in [0, 1]^2, a 100 x 100 grid, iso+line-DD with
 iso_sigma 0.01 / line_sigma 0.2, batch 1024, a first batch of uniform random genotypes.
 Rows: evaluations/s (ours / peer, higher is better) and the coverage reached on the
-same budget (best reachable coverage on this task is ~0.80).
+same budget (best reachable coverage on this task is ~0.80). CMA-ME rows (Fontaine et al.
+2020's 100-D arm, 40 x 40 grid, 5 improvement emitters x 37, sigma0 0.1): evaluations/s,
+coverage and QD score against pyribs' CMA-ME on the same budget.
 
     python bench/map_elites.py [--quick] [--json PATH] [--devices all]
 """
@@ -75,6 +77,41 @@ def ribs_run(batch: int, evals: int, seed: int = 0, repeats: int = 3):
         cov = float(archive.stats.coverage)
     return {"evals_per_s": float(np.median(rates)), "coverage": cov, "evals": iters * batch,
             "evals_per_cpu_s": float(np.median(cpu_rates))}
+
+
+def cma_me_rows(rec: Recorder, quick: bool) -> None:
+    from ribs.archives import GridArchive
+    from ribs.emitters import EvolutionStrategyEmitter
+    from ribs.schedulers import Scheduler
+
+    dim, grid, emitters, lam = 100, (40, 40), 5, 37
+    iters = 100 if quick else 1000
+    tess = qd.grid_tessellation(grid, 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=emitters, emitter_batch=lam, sigma0=0.1)
+    state = qd.cma_me_init(tess, np.full(dim, 0.5, np.float32), config)
+    fn = jax.jit(lambda k, s: qd.cma_me_run_chunk(k, s, config, qd.arm, iters))
+    compile_s, run_s, (final, m) = time_compiled(fn, jax.random.key(0), state, repeats=3)
+    archive = GridArchive(solution_dim=dim, dims=grid, ranges=[(0.0, 1.0)] * 2, seed=0)
+    ems = [EvolutionStrategyEmitter(archive, x0=np.full(dim, 0.5), sigma0=0.1, ranker="2imp",
+                                    selection_rule="mu", restart_rule="no_improvement",
+                                    bounds=[(0.0, 1.0)] * dim, batch_size=lam, seed=i)
+           for i in range(emitters)]
+    scheduler = Scheduler(archive, ems)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        sols = scheduler.ask()
+        obj, meas = arm_numpy(sols)
+        scheduler.tell(obj, meas)
+    ribs_s = time.perf_counter() - t0
+    evals = iters * emitters * lam
+    case = f"cma-me-arm-d{dim}-grid{grid[0]}x{grid[1]}-{emitters}x{lam}"
+    rec.row(case, "evals_per_s", "higher", evals / run_s, compile_s=compile_s, peer="ribs",
+            peer_value=evals / ribs_s, evals=evals)
+    rec.row(case, "coverage", "higher", float(m["coverage"][-1]), peer="ribs",
+            peer_value=float(archive.stats.coverage), evals=evals)
+    rec.row(case, "qd_score", "higher", float(m["qd_score"][-1]), peer="ribs",
+            peer_value=float(archive.stats.qd_score), evals=evals,
+            note="sum of fitness (<= 0) over filled cells; ratio meaningless for negatives")
 
 
 def qdax_run(batch: int, evals: int, seed: int = 0):
@@ -227,6 +264,7 @@ def main() -> None:
         rec.row(f"arm-d{D}-grid{GRID[0]}x{GRID[1]}-b{b}", "evals_per_s", "higher",
                 ob["evals_per_s"], compile_s=ob["compile_s"], evals=ob["evals"],
                 ours_evals_per_cpu_s=ob["evals_per_cpu_s"])
+    cma_me_rows(rec, args.quick)
     if not args.no_hexapod:
         hexapod_rows(rec, args.quick)
     if args.ite or (gpu and not args.quick):

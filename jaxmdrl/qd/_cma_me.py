@@ -162,7 +162,10 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     improves = (ok & (fitness > elite)).reshape(E, L)  # new cell or better than its elite
     ranks = _ranks(fitness.reshape(E, L), elite.reshape(E, L), ok.reshape(E, L), config)
     es = _es_config(config, genotypes.shape[-1])
-    emitters = jax.vmap(lambda s, r: cmaes.tell(s, r, es))(state.emitters, ranks)
+    # lax.map, not vmap: CMA-ES refreshes the eigendecomposition of C only every few
+    # generations (a lax.cond), and under vmap that cond becomes a select that computes it
+    # for every emitter every generation (100-D arm, CPU: 5x slower than pyribs)
+    emitters = jax.lax.map(lambda a: cmaes.tell(a[0], a[1], es), (state.emitters, ranks))
     due = emitters.stop != 0
     if config.restart == "no_improvement":
         due = due | ~jnp.any(improves, axis=1)
