@@ -267,6 +267,19 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
     assert json.loads(js.read_text())["config"]["variation"] == "sampled"
     assert cli_main(["map-elites", "--evals", "8", "--variation", "sampled",
                      "--mutation-rate", "1.5", "--out", str(tmp_path / "bad.npz")]) == 2
+    # CMA-ME: 3 emitters x 8, the emitters' state in the checkpoint, a consistent map
+    assert cli_main(["map-elites", "--evals", "48", "--batch", "24", "--backend", "native",
+                     "--algorithm", "cma-me", "--emitter-batch", "8", "--out", str(out),
+                     "--json", str(js), "--no-progress"]) == 0
+    state, meta, arrays = qd.load_archive(str(out))
+    a = state.archive
+    filled = np.asarray(a.filled)
+    assert "state_blob" in arrays and int(state.evals) == 48 and filled.sum() > 0
+    np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
+                                  np.flatnonzero(filled))
+    assert json.loads(js.read_text())["config"]["algorithm"] == "cma-me"
+    assert cli_main(["map-elites", "--evals", "8", "--algorithm", "cma-me", "--epsilon", "0.05",
+                     "--out", str(tmp_path / "bad.npz")]) == 2
 
 
 def test_command_says_which_acceptance_condition_a_damage_misses():

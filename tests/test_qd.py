@@ -552,3 +552,38 @@ def test_cma_me_restarts_and_bad_config():
     assert int(s_basic.restarts.sum()) < int(s.restarts.sum())
     with pytest.raises(ValueError, match="ranker"):
         qd.CMAMEConfig(ranker="imp").validate()
+
+
+def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
+    """CMA-ME through run_map_elites: stopped by SIGTERM after two chunks and resumed
+    (emitters restored from the checkpoint), it ends with exactly the archive and emitters
+    of an uninterrupted run; the host-evaluation path (native simulators) gives the same."""
+    tess = qd.grid_tessellation((10, 10), 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=3, emitter_batch=8, sigma0=0.2)
+    init = qd.cma_me_init(tess, jnp.full(6, 0.5), config)
+    run = lambda path, **kw: qd.run_map_elites(jax.random.key(43), init, config, qd.arm, 40,  # noqa
+                                               chunk=10, checkpoint=str(path), progress=False,
+                                               **kw)
+    fresh = run(tmp_path / "a.npz")
+
+    def stop_after_two(done, m):
+        if done == 20:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    part = run(tmp_path / "b.npz", on_chunk=stop_after_two)
+    assert part.interrupted and int(part.state.iteration) == 20
+    resumed = run(tmp_path / "b.npz", resume=True)
+    host = qd.run_map_elites(jax.random.key(43), init, config,
+                             lambda g: tuple(np.asarray(a) for a in qd.arm(g)), 40, chunk=10,
+                             checkpoint=str(tmp_path / "c.npz"), progress=False,
+                             host_evaluate=True)
+    for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(resumed.state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(fresh.metrics["qd_score"], resumed.metrics["qd_score"])
+    # the arm evaluated outside jit rounds differently in the last bit (another fusion)
+    for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(host.state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert int(fresh.state.restarts.sum()) > 0  # the emitters' restarts were exercised too
+    with pytest.raises(ValueError, match="cma_me_init"):
+        qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 6), config, qd.arm, 2,
+                          progress=False)

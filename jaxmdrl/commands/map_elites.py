@@ -42,6 +42,14 @@ def add_arguments(p) -> None:
                    help="hexapod physics: the XML's solver settings, or the GPU preset "
                         "(3/4 Newton iterations, frictionless torso contact; ~1.4x on an H100)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--algorithm", choices=("map-elites", "cma-me"), default="map-elites",
+                   help="cma-me: Fontaine et al. 2020's CMA-ES improvement emitters (--batch "
+                        "is split into --emitters x --emitter-batch) instead of variation "
+                        "operators")
+    p.add_argument("--emitter-batch", type=int, default=32,
+                   help="cma-me: candidates per emitter per iteration (CMA-ES lambda)")
+    p.add_argument("--sigma0", type=float, default=0.1,
+                   help="cma-me: initial and restart step size (genotypes in [0, 1])")
     p.add_argument("--variation", choices=("isoline", "gaussian", "sampled"), default="isoline",
                    help="iso+line-DD, Gaussian mutation, or Cully et al. 2015's operator "
                         "(Sferes2 gen::Sampled: genes on --values levels, each redrawn with "
@@ -118,6 +126,22 @@ def run(args) -> int:
                                 num_values=args.values)
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
+    if args.algorithm == "cma-me":
+        check(args.emitter_batch >= 2, f"--emitter-batch must be >= 2, got {args.emitter_batch}")
+        check(args.sigma0 > 0, f"--sigma0 must be > 0, got {args.sigma0}")
+        check(args.epsilon is None, "--epsilon applies to --algorithm map-elites only (CMA-ME "
+                                    "keeps the strict-improvement archive)")
+        check(batch >= args.emitter_batch,
+              f"--batch {batch} is below --emitter-batch {args.emitter_batch}")
+        config = qd.CMAMEConfig(num_emitters=batch // args.emitter_batch,
+                                emitter_batch=args.emitter_batch, sigma0=args.sigma0,
+                                qd_offset=spec["qd_offset"])
+        batch = config.batch_size
+        iterations = max(1, math.ceil(args.evals / batch))
+        init_state = qd.cma_me_init(tess, np.full(GENOTYPE_DIM, 0.5, np.float32), config)
+    else:
+        init_state = qd.map_elites_init(tess, GENOTYPE_DIM)
+
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
             "backend": backend, "env_task": spec["env_task"], "physics": args.physics,
             "command": "jaxmdrl map-elites " + " ".join(sys.argv[2:]) if len(sys.argv) > 2
@@ -125,8 +149,7 @@ def run(args) -> int:
     if not args.resume and os.path.exists(args.out):
         os.unlink(args.out)  # a new run: never resume by accident
     t0 = time.perf_counter()
-    result = qd.run_map_elites(jax.random.key(args.seed), qd.map_elites_init(tess, GENOTYPE_DIM),
-                               config, evaluate, iterations, chunk=chunk, checkpoint=args.out,
+    result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate, iterations, chunk=chunk, checkpoint=args.out,
                                resume=args.resume, host_evaluate=host,
                                progress=not args.no_progress, meta=meta, desc=args.task)
     wall = time.perf_counter() - t0
@@ -147,7 +170,9 @@ def run(args) -> int:
         write_json_atomic(args.json, {
             "command": NAME, "device": device_description(), "seed": args.seed,
             "config": {"task": args.task, "evals": args.evals, "batch": batch, "chunk": chunk,
-                       "backend": backend, "variation": args.variation,
+                       "backend": backend, "algorithm": args.algorithm,
+                       "emitter_batch": args.emitter_batch, "sigma0": args.sigma0,
+                       "variation": args.variation,
                        "iso_sigma": args.iso_sigma, "line_sigma": args.line_sigma,
                        "sigma": args.sigma, "mutation_rate": args.mutation_rate,
                        "values": args.values, "epsilon": args.epsilon,

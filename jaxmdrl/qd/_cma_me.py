@@ -34,6 +34,7 @@ import jax.numpy as jnp
 
 from jaxmdrl import cmaes
 from jaxmdrl.qd._archive import MapElitesArchive, archive_init, archive_insert, archive_metrics
+from jaxmdrl.qd._map_elites import scan_steps
 from jaxmdrl.qd._variation import select_uniform
 from jaxmdrl.utils import check, dataclass, static_field
 
@@ -197,11 +198,5 @@ def cma_me_run_chunk(key: jax.Array, state: CMAMEState, config: CMAMEConfig, eva
                      num_iterations: int):
     """``num_iterations`` (K) iterations as one ``lax.scan``; metrics stacked ``[K]``.
     Iteration i uses ``sub`` of ``key, sub = split(key)``, as :func:`run_chunk`."""
-    def body(carry, _):
-        state, key = carry
-        key, key_step = jax.random.split(key)
-        state, metrics = cma_me_step(state, key_step, config, evaluate)
-        return (state, key), metrics
-
-    (state, _), metrics = jax.lax.scan(body, (state, key), None, length=num_iterations)
-    return state, metrics
+    return scan_steps(lambda s, k: cma_me_step(s, k, config, evaluate), key, state,
+                      num_iterations)

@@ -1,6 +1,9 @@
 """The MAP-Elites driver: K iterations per compiled call, a progress bar, an atomic
 checkpoint (archive, state, key, metric history) after every chunk, bit-for-bit resume,
-and a host-evaluation path (ask in jit, evaluate on the host, tell in jit).
+and a host-evaluation path (ask in jit, evaluate on the host, tell in jit). It drives
+MAP-Elites (a :class:`MapElitesConfig` and :class:`MapElitesState`) and CMA-ME (a
+:class:`CMAMEConfig` and :class:`CMAMEState`, whose emitters are checkpointed too, as a
+``flax.serialization`` blob).
 
 Determinism: chunk j draws ``key, key_chunk = split(key)`` and the chunk's iterations
 use the successive ``sub`` of ``key_chunk, sub = split(key_chunk)``; the checkpoint stores the carried ``key`` and the chunk
@@ -17,7 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import flax.serialization
+
 from jaxmdrl.qd._archive import CVTTessellation, GridTessellation, MapElitesArchive
+from jaxmdrl.qd._cma_me import (CMAMEConfig, CMAMEState, cma_me_ask, cma_me_run_chunk,
+                                cma_me_tell)
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     tell)
 from jaxmdrl.parallel import batch_mesh, shard_batch
@@ -29,7 +36,7 @@ METRICS = ("coverage", "qd_score", "max_fitness", "inserted")
 
 @dataclass
 class MapElitesResult:
-    """state: final MapElitesState; metrics: dict name -> ``np.ndarray [iterations]``
+    """state: final MapElitesState (CMAMEState for CMA-ME); metrics: dict name -> ``np.ndarray [iterations]``
     (per iteration, over the whole run including resumed parts); interrupted: stopped by
     SIGTERM/SIGINT before the end (the checkpoint holds the last finished chunk)."""
 
@@ -109,10 +116,11 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
                    host_evaluate: bool = False, progress: bool = True,
                    on_chunk: Callable | None = None, meta: dict | None = None,
                    desc: str = "map-elites", devices="auto") -> MapElitesResult:
-    """Run ``iterations`` MAP-Elites iterations of ``config.batch_size`` evaluations.
+    """Run ``iterations`` MAP-Elites (or CMA-ME) iterations of ``config.batch_size``
+    evaluations.
 
-    key: a PRNG key (consumed). state: from :func:`map_elites_init` (the template of a
-    resumed run too). evaluate: ``genotypes [B, D] -> (fitness [B], descriptors [B, E],
+    key: a PRNG key (consumed). state: from :func:`map_elites_init` (or
+    :func:`cma_me_init` with a :class:`CMAMEConfig`; the template of a resumed run too). evaluate: ``genotypes [B, D] -> (fitness [B], descriptors [B, E],
     valid [B])``; jittable unless ``host_evaluate=True`` (then it gets and may return
     NumPy arrays, and ask/tell are jitted around it). chunk: K iterations per compiled
     call and per checkpoint. checkpoint: path of the .npz written atomically after every
@@ -126,6 +134,10 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     archive is the same as on one device for the same seed.
     """
     config = config.validate()
+    cma = isinstance(config, CMAMEConfig)
+    check(cma == isinstance(state, CMAMEState),
+          f"a {type(config).__name__} needs the state of its own init "
+          f"({'cma_me_init' if cma else 'map_elites_init'}), got {type(state).__name__}")
     check(iterations >= 1 and chunk >= 1, "iterations and chunk must be >= 1")
     run_meta = {"config": repr(config), "chunk": int(chunk), "iterations": int(iterations),
                 "batch_size": config.batch_size}
@@ -142,12 +154,18 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
               f"cannot resume {checkpoint!r}: its tessellation differs from this run's")
         check(loaded.archive.genotypes.shape == state.archive.genotypes.shape,
               f"cannot resume {checkpoint!r}: genotype shape differs")
-        state = MapElitesState(
-            archive=state.archive.replace(
-                genotypes=loaded.archive.genotypes.astype(state.archive.genotypes.dtype),
-                fitness=loaded.archive.fitness.astype(state.archive.fitness.dtype),
-                descriptors=loaded.archive.descriptors.astype(state.archive.descriptors.dtype)),
-            iteration=loaded.iteration, evals=loaded.evals)
+        if cma:
+            check("state_blob" in arrays,
+                  f"cannot resume {checkpoint!r}: it holds no CMA-ME emitter state")
+            state = flax.serialization.from_bytes(state, arrays["state_blob"].tobytes())
+        else:
+            state = MapElitesState(
+                archive=state.archive.replace(
+                    genotypes=loaded.archive.genotypes.astype(state.archive.genotypes.dtype),
+                    fitness=loaded.archive.fitness.astype(state.archive.fitness.dtype),
+                    descriptors=loaded.archive.descriptors.astype(
+                        state.archive.descriptors.dtype)),
+                iteration=loaded.iteration, evals=loaded.evals)
         key = jax.random.wrap_key_data(jnp.asarray(arrays["key"]))
         done = int(driver["done"])
         for m in METRICS:
@@ -158,11 +176,29 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
             return
         info = dict(meta or {})
         info["driver"] = dict(run_meta, done=done)
-        save_archive(checkpoint, state, info, key=jax.random.key_data(key),
-                     **{f"history_{m}": history[m] for m in METRICS})
+        extra = {f"history_{m}": history[m] for m in METRICS}
+        if cma:
+            extra["state_blob"] = np.frombuffer(flax.serialization.to_bytes(state), np.uint8)
+        save_archive(checkpoint, state, info, key=jax.random.key_data(key), **extra)
 
     state = jax.tree.map(jnp.copy, state)  # the compiled chunk donates its state argument
-    if host_evaluate:
+    if host_evaluate and cma:
+        ask_fn = jax.jit(lambda k, s: cma_me_ask(k, s, config))
+        tell_fn = jax.jit(lambda k, s, g, f, d, v: cma_me_tell(k, s, g, f, d, v, config))
+        split = jax.jit(jax.random.split)
+
+        def chunk_fn(key, state, n):  # the keys of cma_me_run_chunk / cma_me_step
+            ms = []
+            for _ in range(n):
+                key, key_step = split(key)
+                key_ask, key_tell = split(key_step)
+                genotypes, state = ask_fn(key_ask, state)
+                fitness, descriptors, valid = evaluate(np.asarray(genotypes))
+                state, m = tell_fn(key_tell, state, genotypes, jnp.asarray(fitness),
+                                   jnp.asarray(descriptors), jnp.asarray(valid, bool))
+                ms.append(m)
+            return state, jax.tree.map(lambda *x: jnp.stack(x), *ms)
+    elif host_evaluate:
         ask_fn = jax.jit(lambda k, s: ask(k, s, config))
         tell_fn = jax.jit(lambda s, g, f, d, v: tell(s, g, f, d, v, config))
 
@@ -183,6 +219,10 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
         compiled = {}
 
         def chunk_fn(key, state, n):
+            if n not in compiled and cma:
+                compiled[n] = jax.jit(
+                    lambda k, s, n=n: cma_me_run_chunk(k, s, config, evaluate, n),
+                    donate_argnums=(1,))
             if n not in compiled:  # the last chunk may be shorter: one more compile
                 compiled[n] = make_run_chunk(config, evaluate, n)
             return compiled[n](key, state)

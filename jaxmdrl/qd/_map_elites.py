@@ -150,10 +150,16 @@ def run_chunk(key: jax.Array, state: MapElitesState, config: MapElitesConfig,
     The key is carried: iteration i uses ``sub`` of ``key, sub = split(key)`` (so a
     host loop can replay the same keys, and ``vmap`` over keys runs replicates).
     """
+    return scan_steps(lambda s, k: step(s, k, config, evaluate), key, state, num_iterations)
+
+
+def scan_steps(step_fn, key: jax.Array, state, num_iterations: int):
+    """``num_iterations`` calls of ``step_fn(state, key) -> (state, metrics)`` as one
+    ``lax.scan``, iteration i with ``sub`` of ``key, sub = split(key)``; metrics ``[K]``."""
     def body(carry, _):
         state, key = carry
         key, key_step = jax.random.split(key)
-        state, metrics = step(state, key_step, config, evaluate)
+        state, metrics = step_fn(state, key_step)
         return (state, key), metrics
 
     (state, _), metrics = jax.lax.scan(body, (state, key), None, length=num_iterations)
