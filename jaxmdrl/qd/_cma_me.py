@@ -163,10 +163,15 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     improves = (ok & (fitness > elite)).reshape(E, L)  # new cell or better than its elite
     ranks = _ranks(fitness.reshape(E, L), elite.reshape(E, L), ok.reshape(E, L), config)
     es = _es_config(config, genotypes.shape[-1])
-    # lax.map, not vmap: CMA-ES refreshes the eigendecomposition of C only every few
-    # generations (a lax.cond), and under vmap that cond becomes a select that computes it
-    # for every emitter every generation (100-D arm, CPU: 5x slower than pyribs)
-    emitters = jax.lax.map(lambda a: cmaes.tell(a[0], a[1], es), (state.emitters, ranks))
+    # On a CPU, lax.map, not vmap: CMA-ES refreshes the eigendecomposition of C only every
+    # few generations (a lax.cond), and under vmap that cond becomes a select that computes
+    # it for every emitter every generation (100-D arm: 5x slower than pyribs). On a GPU a
+    # batched eigh of all emitters costs about one, and E sequential tells would not.
+    one = lambda a: cmaes.tell(a[0], a[1], es)  # noqa: E731
+    if jax.default_backend() == "cpu":
+        emitters = jax.lax.map(one, (state.emitters, ranks))
+    else:
+        emitters = jax.vmap(one)((state.emitters, ranks))
     due = emitters.stop != 0
     if config.restart == "no_improvement":
         due = due | ~jnp.any(improves, axis=1)
