@@ -44,7 +44,7 @@ class CMAMEConfig:
     """Static configuration (changing any field recompiles).
 
     num_emitters: E. emitter_batch: L, candidates per emitter per iteration (CMA-ES
-    lambda; the paper: 37). sigma0: initial / restart step size (genotype units). low,
+    lambda). sigma0: initial / restart step size (genotype units). low,
     high: genotype box (CMA-ES' smooth bound transformation keeps candidates inside).
     ranker: ``"improvement"`` or ``"optimizing"``. restart: ``"no_improvement"`` (the
     paper's) or ``"basic"`` (only CMA-ES' stopping criteria; pyribs' names). qd_offset: as
