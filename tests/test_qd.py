@@ -490,6 +490,12 @@ def test_cma_me_ranks_are_the_two_stage_improvement_rule():
     np.testing.assert_array_equal(status[ours], status[order])
     np.testing.assert_array_equal(value[ours], value[order])
     assert (status[ours] == -1).sum() == (~ok).sum() and np.all(status[ours][-(~ok).sum():] == -1)
+    # the optimizing emitter: by fitness alone, invalid last
+    opt = np.asarray(_ranks(jnp.asarray(f[None]), jnp.asarray(elite[None]), jnp.asarray(ok[None]),
+                            qd.CMAMEConfig(ranker="optimizing")))[0].astype(int)
+    by_f = np.argsort(opt)
+    np.testing.assert_array_equal(f[by_f][:ok.sum()], np.sort(f[ok])[::-1])
+    assert not ok[by_f][ok.sum():].any()
 
 
 def test_cma_me_arm_100d_matches_ribs_and_beats_map_elites():
