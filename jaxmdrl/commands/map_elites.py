@@ -149,7 +149,8 @@ def run(args) -> int:
     if not args.resume and os.path.exists(args.out):
         os.unlink(args.out)  # a new run: never resume by accident
     t0 = time.perf_counter()
-    result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate, iterations, chunk=chunk, checkpoint=args.out,
+    result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate,
+                               iterations, chunk=chunk, checkpoint=args.out,
                                resume=args.resume, host_evaluate=host,
                                progress=not args.no_progress, meta=meta, desc=args.task)
     wall = time.perf_counter() - t0

@@ -40,9 +40,9 @@ class FitConfig:
     ``objective``: ``"lml"`` (default; type-II maximum likelihood) or ``"loo"``
     (leave-one-out cross-validation, R&W section 5.4.2, Limbo's ``KernelLooOpt``: more
     robust to a misspecified kernel, since it scores predictions rather than the model's
-    own probability of the data); ``optimizer``: ``"lbfgs"`` (default) or ``"adam"``; ``max_steps``: iterations per
-    start; ``tol``: stop a start when the gradient norm of the per-point objective falls
-    below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
+    own probability of the data); ``optimizer``: ``"lbfgs"`` (default) or ``"adam"``;
+    ``max_steps``: iterations per start; ``tol``: stop a start when the gradient norm of
+    the per-point objective falls below it (L-BFGS); ``restarts``: number of starts (1 = only the given parameters);
     ``restart_scale``: std of the log-space perturbation of the other starts;
     ``fit_noise`` / ``fit_mean``: whether noise / mean parameters move; ``min_noise``:
     lower bound of the noise variance relative to the kernel's prior variance (default

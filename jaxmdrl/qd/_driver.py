@@ -36,9 +36,10 @@ METRICS = ("coverage", "qd_score", "max_fitness", "inserted")
 
 @dataclass
 class MapElitesResult:
-    """state: final MapElitesState (CMAMEState for CMA-ME); metrics: dict name -> ``np.ndarray [iterations]``
-    (per iteration, over the whole run including resumed parts); interrupted: stopped by
-    SIGTERM/SIGINT before the end (the checkpoint holds the last finished chunk)."""
+    """state: final MapElitesState (CMAMEState for CMA-ME); metrics: dict name ->
+    ``np.ndarray [iterations]`` (per iteration, over the whole run including resumed
+    parts); interrupted: stopped by SIGTERM/SIGINT before the end (the checkpoint holds
+    the last finished chunk)."""
 
     state: MapElitesState
     metrics: dict
@@ -120,9 +121,10 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     evaluations.
 
     key: a PRNG key (consumed). state: from :func:`map_elites_init` (or
-    :func:`cma_me_init` with a :class:`CMAMEConfig`; the template of a resumed run too). evaluate: ``genotypes [B, D] -> (fitness [B], descriptors [B, E],
-    valid [B])``; jittable unless ``host_evaluate=True`` (then it gets and may return
-    NumPy arrays, and ask/tell are jitted around it). chunk: K iterations per compiled
+    :func:`cma_me_init` with a :class:`CMAMEConfig`; the template of a resumed run too).
+    evaluate: ``genotypes [B, D] -> (fitness [B], descriptors [B, E], valid [B])``;
+    jittable unless ``host_evaluate=True`` (then it gets and may return NumPy arrays, and
+    ask/tell are jitted around it). chunk: K iterations per compiled
     call and per checkpoint. checkpoint: path of the .npz written atomically after every
     chunk (also the final archive file); with ``resume=True`` and an existing file the
     run continues from it (chunk, iterations, config and tessellation must match).
