@@ -112,6 +112,66 @@ def cma_me_rows(rec: Recorder, quick: bool) -> None:
     rec.row(case, "qd_score", "higher", float(m["qd_score"][-1]), peer="ribs",
             peer_value=float(archive.stats.qd_score), evals=evals,
             note="sum of fitness (<= 0) over filled cells; ratio meaningless for negatives")
+    q = qdax_cma_me_run(dim, grid, emitters, lam, evals)
+    if "error" in q:
+        rec.row(case, "evals_per_s", "higher", evals / run_s, peer="qdax", peer_value=None,
+                note=q["error"])
+        return
+    note = ("qdax's CMAPoolEmitter of CMAImprovementEmitters: one emitter of the pool per "
+            "iteration (lam per iteration), unbounded genotypes clipped to [0, 1] for "
+            "evaluation")
+    rec.row(case, "evals_per_s", "higher", evals / run_s, compile_s=compile_s, peer="qdax",
+            peer_value=q["evals_per_s"], peer_compile_s=q["compile_s"], evals=evals,
+            peer_evals=q["evals"], note=note)
+    rec.row(case, "coverage", "higher", float(m["coverage"][-1]), peer="qdax",
+            peer_value=q["coverage"], evals=evals, peer_evals=q["evals"])
+    rec.row(case, "qd_score", "higher", float(m["qd_score"][-1]), peer="qdax",
+            peer_value=q["qd_score"], evals=evals, peer_evals=q["evals"])
+
+
+def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
+    """QDax's CMA-ME (a pool of improvement emitters) on the same arm and budget."""
+    try:
+        from qdax.core.containers.mapelites_repertoire import compute_euclidean_centroids
+        from qdax.core.emitters.cma_improvement_emitter import CMAImprovementEmitter
+        from qdax.core.emitters.cma_pool_emitter import CMAPoolEmitter
+        from qdax.core.map_elites import MAPElites
+        from qdax.utils.metrics import default_qd_metrics
+    except Exception as exc:  # noqa: BLE001 - report why the peer is missing
+        return {"error": f"qdax unavailable: {type(exc).__name__}: {exc}"}
+    prev = jax.config.jax_debug_key_reuse
+    jax.config.update("jax_debug_key_reuse", False)
+    try:
+        centroids = compute_euclidean_centroids(grid_shape=grid, minval=0.0, maxval=1.0)
+        emitter = CMAPoolEmitter(num_states=emitters, emitter=CMAImprovementEmitter(
+            batch_size=lam, genotype_dim=dim, centroids=centroids, sigma_g=0.1))
+
+        def scoring(genotypes, key):
+            f, d, _ = qd.arm(jax.numpy.clip(genotypes, 0.0, 1.0))
+            return f, d, {}
+
+        me = MAPElites(scoring_function=scoring, emitter=emitter,
+                       metrics_function=partial(default_qd_metrics, qd_offset=0.0))
+        key_init, key_run = jax.random.split(jax.random.key(0))
+        repertoire, emitter_state, _ = me.init(jax.numpy.full((lam, dim), 0.5), centroids,
+                                               key_init)
+        iters = max(1, evals // lam - 1)
+
+        @jax.jit
+        def run(repertoire, emitter_state, key):
+            (rep, _, _), m = jax.lax.scan(me.scan_update, (repertoire, emitter_state, key),
+                                          None, length=iters)
+            return m
+
+        compile_s, run_s, m = time_compiled(run, repertoire, emitter_state, key_run, repeats=1)
+    except Exception as exc:  # noqa: BLE001
+        return {"error": f"qdax CMA-ME failed with jax {jax.__version__}: "
+                         f"{type(exc).__name__}: {exc}"[:300]}
+    finally:
+        jax.config.update("jax_debug_key_reuse", prev)
+    return {"evals_per_s": (iters + 1) * lam / run_s, "compile_s": compile_s,
+            "coverage": float(m["coverage"][-1]) / 100.0,
+            "qd_score": float(m["qd_score"][-1]), "evals": (iters + 1) * lam}
 
 
 def qdax_run(batch: int, evals: int, seed: int = 0):
