@@ -129,12 +129,16 @@ def cma_me_rows(rec: Recorder, quick: bool) -> None:
             peer_value=q["qd_score"], evals=evals, peer_evals=q["evals"])
 
 
-def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
-    """QDax's CMA-ME (a pool of improvement emitters) on the same arm and budget."""
+def _qdax(make_emitter, grid: tuple, init_genotypes, evals: int, batch: int, clip: bool):
+    """The harness both QDax peers share: QDax's MAPElites on the arm over a grid of
+    ``grid`` cells, with the emitter ``make_emitter(centroids)`` (QDax imports inside it),
+    initialised with ``init_genotypes(key)`` and run as one jitted scan of ``evals //
+    batch - 1`` updates (``clip``: genotypes clipped to [0, 1] for evaluation, for
+    emitters without bounds). Returns evals_per_s, compile_s, coverage, qd_score, evals,
+    version; or ``{"error": why}`` when QDax is missing or fails."""
     try:
+        import qdax
         from qdax.core.containers.mapelites_repertoire import compute_euclidean_centroids
-        from qdax.core.emitters.cma_improvement_emitter import CMAImprovementEmitter
-        from qdax.core.emitters.cma_pool_emitter import CMAPoolEmitter
         from qdax.core.map_elites import MAPElites
         from qdax.utils.metrics import default_qd_metrics
     except Exception as exc:  # noqa: BLE001 - report why the peer is missing
@@ -143,85 +147,60 @@ def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
     jax.config.update("jax_debug_key_reuse", False)
     try:
         centroids = compute_euclidean_centroids(grid_shape=grid, minval=0.0, maxval=1.0)
-        emitter = CMAPoolEmitter(num_states=emitters, emitter=CMAImprovementEmitter(
-            batch_size=lam, genotype_dim=dim, centroids=centroids, sigma_g=0.1))
 
         def scoring(genotypes, key):
-            f, d, _ = qd.arm(jax.numpy.clip(genotypes, 0.0, 1.0))
+            f, d, _ = qd.arm(jax.numpy.clip(genotypes, 0.0, 1.0) if clip else genotypes)
             return f, d, {}
 
-        me = MAPElites(scoring_function=scoring, emitter=emitter,
+        me = MAPElites(scoring_function=scoring, emitter=make_emitter(centroids),
                        metrics_function=partial(default_qd_metrics, qd_offset=0.0))
-        key_init, key_run = jax.random.split(jax.random.key(0))
-        repertoire, emitter_state, _ = me.init(jax.numpy.full((lam, dim), 0.5), centroids,
-                                               key_init)
-        iters = max(1, evals // lam - 1)
-
-        @jax.jit
-        def run(repertoire, emitter_state, key):
-            (rep, _, _), m = jax.lax.scan(me.scan_update, (repertoire, emitter_state, key),
-                                          None, length=iters)
-            return m
-
-        compile_s, run_s, m = time_compiled(run, repertoire, emitter_state, key_run, repeats=1)
-    except Exception as exc:  # noqa: BLE001
-        return {"error": f"qdax CMA-ME failed with jax {jax.__version__}: "
-                         f"{type(exc).__name__}: {exc}"[:300]}
-    finally:
-        jax.config.update("jax_debug_key_reuse", prev)
-    return {"evals_per_s": (iters + 1) * lam / run_s, "compile_s": compile_s,
-            "coverage": float(m["coverage"][-1]) / 100.0,
-            "qd_score": float(m["qd_score"][-1]), "evals": (iters + 1) * lam}
-
-
-def qdax_run(batch: int, evals: int, seed: int = 0):
-    """QDax's MAPElites (brute-force nearest-centroid insertion), jitted scan."""
-    try:
-        from qdax.core.containers.mapelites_repertoire import compute_euclidean_centroids
-        from qdax.core.emitters.mutation_operators import isoline_variation
-        from qdax.core.emitters.standard_emitters import MixingEmitter
-        from qdax.core.map_elites import MAPElites
-        from qdax.utils.metrics import default_qd_metrics
-    except Exception as exc:  # noqa: BLE001 - report why the peer is missing
-        return {"error": f"qdax unavailable: {type(exc).__name__}: {exc}"}
-    import qdax
-
-    prev = jax.config.jax_debug_key_reuse
-    jax.config.update("jax_debug_key_reuse", False)
-    try:
-        centroids = compute_euclidean_centroids(grid_shape=GRID, minval=0.0, maxval=1.0)
-        emitter = MixingEmitter(mutation_fn=lambda x, k: x,
-                                variation_fn=partial(isoline_variation, iso_sigma=ISO,
-                                                     line_sigma=LINE, minval=0.0, maxval=1.0),
-                                variation_percentage=1.0, batch_size=batch)
-
-        def scoring(genotypes, key):
-            f, d, _ = qd.arm(genotypes)
-            return f, d, {}
-
-        me = MAPElites(scoring_function=scoring, emitter=emitter,
-                       metrics_function=partial(default_qd_metrics, qd_offset=0.0))
-        key_init, key_g, key_run = jax.random.split(jax.random.key(seed), 3)
-        init = jax.random.uniform(key_g, (batch, D))
-        repertoire, emitter_state, _ = me.init(init, centroids, key_init)
+        key_init, key_g, key_run = jax.random.split(jax.random.key(0), 3)
+        repertoire, emitter_state, _ = me.init(init_genotypes(key_g), centroids, key_init)
         iters = max(1, evals // batch - 1)
 
         @jax.jit
         def run(repertoire, emitter_state, key):
-            (rep, es, _), m = jax.lax.scan(me.scan_update, (repertoire, emitter_state, key),
-                                           None, length=iters)
-            return rep, m
+            _, m = jax.lax.scan(me.scan_update, (repertoire, emitter_state, key), None,
+                                length=iters)
+            return m
 
-        compile_s, run_s, (rep, m) = time_compiled(run, repertoire, emitter_state, key_run,
-                                                   repeats=1)
-        cov = float(m["coverage"][-1]) / 100.0
+        compile_s, run_s, m = time_compiled(run, repertoire, emitter_state, key_run, repeats=1)
     except Exception as exc:  # noqa: BLE001
         return {"error": f"qdax {getattr(qdax, '__version__', '?')} failed with jax "
                          f"{jax.__version__}: {type(exc).__name__}: {exc}"[:300]}
     finally:
         jax.config.update("jax_debug_key_reuse", prev)
-    return {"evals_per_s": iters * batch / run_s, "compile_s": compile_s, "coverage": cov,
+    return {"evals_per_s": iters * batch / run_s, "compile_s": compile_s,
+            "coverage": float(m["coverage"][-1]) / 100.0, "qd_score": float(m["qd_score"][-1]),
             "evals": iters * batch, "version": getattr(qdax, "__version__", None)}
+
+
+def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
+    """QDax's CMA-ME (a pool of improvement emitters, one per iteration, no bounds)."""
+    def make_emitter(centroids):
+        from qdax.core.emitters.cma_improvement_emitter import CMAImprovementEmitter
+        from qdax.core.emitters.cma_pool_emitter import CMAPoolEmitter
+
+        return CMAPoolEmitter(num_states=emitters, emitter=CMAImprovementEmitter(
+            batch_size=lam, genotype_dim=dim, centroids=centroids, sigma_g=0.1))
+
+    return _qdax(make_emitter, grid, lambda key: jax.numpy.full((lam, dim), 0.5), evals, lam,
+                 clip=True)
+
+
+def qdax_run(batch: int, evals: int):
+    """QDax's MAPElites (brute-force nearest-centroid insertion) with iso+line-DD."""
+    def make_emitter(centroids):
+        from qdax.core.emitters.mutation_operators import isoline_variation
+        from qdax.core.emitters.standard_emitters import MixingEmitter
+
+        return MixingEmitter(mutation_fn=lambda x, k: x,
+                             variation_fn=partial(isoline_variation, iso_sigma=ISO,
+                                                  line_sigma=LINE, minval=0.0, maxval=1.0),
+                             variation_percentage=1.0, batch_size=batch)
+
+    return _qdax(make_emitter, GRID, lambda key: jax.random.uniform(key, (batch, D)), evals,
+                 batch, clip=False)
 
 
 def ite_rows(rec: Recorder, seeds: int) -> None:

@@ -117,13 +117,7 @@ def run(args) -> int:
     chunk = args.chunk or (20 if gpu else 4)
     spec = TASKS[args.task]
     evaluate, host, backend = hexapod_evaluator(args.task, args.backend, args.physics)
-    iterations = max(1, math.ceil(args.evals / batch))
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
-    config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
-                                iso_sigma=args.iso_sigma, line_sigma=args.line_sigma,
-                                sigma=args.sigma, qd_offset=spec["qd_offset"],
-                                epsilon=args.epsilon, mutation_rate=args.mutation_rate,
-                                num_values=args.values)
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
     if args.algorithm == "cma-me":
@@ -136,11 +130,16 @@ def run(args) -> int:
         config = qd.CMAMEConfig(num_emitters=batch // args.emitter_batch,
                                 emitter_batch=args.emitter_batch, sigma0=args.sigma0,
                                 qd_offset=spec["qd_offset"])
-        batch = config.batch_size
-        iterations = max(1, math.ceil(args.evals / batch))
+        batch = config.batch_size  # a whole number of emitters
         init_state = qd.cma_me_init(tess, np.full(GENOTYPE_DIM, 0.5, np.float32), config)
     else:
+        config = qd.MapElitesConfig(batch_size=batch, variation=args.variation,
+                                    iso_sigma=args.iso_sigma, line_sigma=args.line_sigma,
+                                    sigma=args.sigma, qd_offset=spec["qd_offset"],
+                                    epsilon=args.epsilon, mutation_rate=args.mutation_rate,
+                                    num_values=args.values)
         init_state = qd.map_elites_init(tess, GENOTYPE_DIM)
+    iterations = max(1, math.ceil(args.evals / batch))
 
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
             "backend": backend, "env_task": spec["env_task"], "physics": args.physics,

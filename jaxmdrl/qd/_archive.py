@@ -201,6 +201,13 @@ def archive_init(tessellation, genotype_dim: int, dtype=jnp.float32) -> MapElite
     )
 
 
+def eligible(fitness: jax.Array, descriptors: jax.Array, valid: jax.Array | None) -> jax.Array:
+    """``[B] bool``: valid (None = all) with finite fitness and descriptors -- the
+    candidates :func:`archive_insert` may insert."""
+    ok = jnp.isfinite(fitness) & jnp.all(jnp.isfinite(descriptors), axis=-1)
+    return ok if valid is None else ok & valid.astype(bool)
+
+
 @functools.partial(jax.jit, static_argnames=("epsilon",))
 def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax.Array,
                    descriptors: jax.Array, valid: jax.Array | None = None,
@@ -228,9 +235,7 @@ def archive_insert(archive: MapElitesArchive, genotypes: jax.Array, fitness: jax
     c = archive.num_cells
     b = fitness.shape[0]
     fitness = fitness.astype(archive.fitness.dtype)
-    ok = jnp.isfinite(fitness) & jnp.all(jnp.isfinite(descriptors), axis=-1)
-    if valid is not None:
-        ok = ok & valid.astype(bool)
+    ok = eligible(fitness, descriptors, valid)
     cell = jnp.where(ok, archive.tessellation.index(descriptors), c)
     # best of the batch per cell (out-of-range cell c is dropped by the scatter)
     best = jnp.full((c,), -jnp.inf, fitness.dtype).at[cell].max(fitness, mode="drop")

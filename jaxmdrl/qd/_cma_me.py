@@ -33,7 +33,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxmdrl import cmaes
-from jaxmdrl.qd._archive import MapElitesArchive, archive_init, archive_insert, archive_metrics
+from jaxmdrl.qd._archive import (MapElitesArchive, archive_init, archive_insert,
+                                 archive_metrics, eligible)
 from jaxmdrl.qd._map_elites import scan_steps
 from jaxmdrl.qd._variation import select_uniform
 from jaxmdrl.utils import check, dataclass, static_field
@@ -140,10 +141,7 @@ def _ranks(fitness, elite, ok, config: CMAMEConfig):
         value = jnp.where(new, fitness, jnp.where(ok, fitness - elite, -jnp.inf))
     # lexicographic: stage ascending, then value descending (the last key is the primary)
     order = jax.vmap(lambda v, s: jnp.lexsort((-v, s)))(value, stage)
-    L = fitness.shape[-1]
-    ranks = jax.vmap(lambda o: jnp.zeros(L, jnp.int32).at[o].set(jnp.arange(L, dtype=jnp.int32)))(
-        order)
-    return ranks.astype(fitness.dtype)
+    return jnp.argsort(order, axis=-1).astype(fitness.dtype)  # rank = inverse permutation
 
 
 def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness: jax.Array,
@@ -154,9 +152,7 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     E, L = config.num_emitters, config.emitter_batch
     archive = state.archive
     fitness = fitness.astype(archive.fitness.dtype)
-    ok = jnp.isfinite(fitness) & jnp.all(jnp.isfinite(descriptors), axis=-1)
-    if valid is not None:
-        ok = ok & valid.astype(bool)
+    ok = eligible(fitness, descriptors, valid)
     cell = archive.tessellation.index(descriptors)
     elite = jnp.where(ok, archive.fitness[jnp.clip(cell, 0, archive.num_cells - 1)], -jnp.inf)
     new_archive, inserted = archive_insert(archive, genotypes, fitness, descriptors, ok)

@@ -184,36 +184,34 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
         save_archive(checkpoint, state, info, key=jax.random.key_data(key), **extra)
 
     state = jax.tree.map(jnp.copy, state)  # the compiled chunk donates its state argument
-    if host_evaluate and cma:
-        ask_fn = jax.jit(lambda k, s: cma_me_ask(k, s, config))
-        tell_fn = jax.jit(lambda k, s, g, f, d, v: cma_me_tell(k, s, g, f, d, v, config))
+    if host_evaluate:
         split = jax.jit(jax.random.split)
 
-        def chunk_fn(key, state, n):  # the keys of cma_me_run_chunk / cma_me_step
-            ms = []
-            for _ in range(n):
-                key, key_step = split(key)
-                key_ask, key_tell = split(key_step)
+        def evaluated(genotypes):
+            fitness, descriptors, valid = evaluate(np.asarray(genotypes))
+            return jnp.asarray(fitness), jnp.asarray(descriptors), jnp.asarray(valid, bool)
+
+        if cma:  # the keys of cma_me_step
+            ask_fn = jax.jit(lambda k, s: cma_me_ask(k, s, config))
+            tell_fn = jax.jit(lambda k, s, g, f, d, v: cma_me_tell(k, s, g, f, d, v, config))
+
+            def host_step(key, state):
+                key_ask, key_tell = split(key)
                 genotypes, state = ask_fn(key_ask, state)
-                fitness, descriptors, valid = evaluate(np.asarray(genotypes))
-                state, m = tell_fn(key_tell, state, genotypes, jnp.asarray(fitness),
-                                   jnp.asarray(descriptors), jnp.asarray(valid, bool))
-                ms.append(m)
-            return state, jax.tree.map(lambda *x: jnp.stack(x), *ms)
-    elif host_evaluate:
-        ask_fn = jax.jit(lambda k, s: ask(k, s, config))
-        tell_fn = jax.jit(lambda s, g, f, d, v: tell(s, g, f, d, v, config))
+                return tell_fn(key_tell, state, genotypes, *evaluated(genotypes))
+        else:
+            ask_fn = jax.jit(lambda k, s: ask(k, s, config))
+            tell_fn = jax.jit(lambda s, g, f, d, v: tell(s, g, f, d, v, config))
 
-        split = jax.jit(jax.random.split)
+            def host_step(key, state):
+                genotypes = ask_fn(key, state)
+                return tell_fn(state, genotypes, *evaluated(genotypes))
 
-        def chunk_fn(key, state, n):
+        def chunk_fn(key, state, n):  # the keys of scan_steps
             ms = []
             for _ in range(n):
                 key, key_step = split(key)
-                genotypes = ask_fn(key_step, state)
-                fitness, descriptors, valid = evaluate(np.asarray(genotypes))
-                state, m = tell_fn(state, genotypes, jnp.asarray(fitness),
-                                   jnp.asarray(descriptors), jnp.asarray(valid, bool))
+                state, m = host_step(key_step, state)
                 ms.append(m)
             return state, jax.tree.map(lambda *x: jnp.stack(x), *ms)
     else:
@@ -221,12 +219,10 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
         compiled = {}
 
         def chunk_fn(key, state, n):
-            if n not in compiled and cma:
+            if n not in compiled:  # the last chunk may be shorter: one more compile
                 compiled[n] = jax.jit(
                     lambda k, s, n=n: cma_me_run_chunk(k, s, config, evaluate, n),
-                    donate_argnums=(1,))
-            if n not in compiled:  # the last chunk may be shorter: one more compile
-                compiled[n] = make_run_chunk(config, evaluate, n)
+                    donate_argnums=(1,)) if cma else make_run_chunk(config, evaluate, n)
             return compiled[n](key, state)
 
     from tqdm.auto import tqdm
