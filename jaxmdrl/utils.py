@@ -1,6 +1,6 @@
 """Small shared helpers: the one pytree-dataclass helper, errors, files, devices.
 
-Every state and config object in the package is a ``flax.struct.dataclass``
+Every state and config object in the package is a frozen pytree dataclass
 (``dataclass`` below); static fields (sizes, variants) are declared with
 ``static_field()`` so changing them recompiles and traced fields never do.
 """
@@ -8,6 +8,7 @@ Every state and config object in the package is a ``flax.struct.dataclass``
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import os
@@ -17,15 +18,84 @@ from typing import Any
 
 import jax
 import numpy as np
-from flax import struct
+from flax import serialization
 
-dataclass = struct.dataclass
-field = struct.field
+def field(pytree_node: bool = True, **kwargs: Any):
+    """A dataclass field; ``pytree_node=False`` makes it static (hashed, never traced)."""
+    metadata = dict(kwargs.pop("metadata", None) or {}, pytree_node=pytree_node)
+    return dataclasses.field(metadata=metadata, **kwargs)
 
 
 def static_field(**kwargs: Any):
     """A dataclass field that is part of the static (hashed) config, not a traced leaf."""
-    return struct.field(pytree_node=False, **kwargs)
+    return field(pytree_node=False, **kwargs)
+
+
+def dataclass(cls=None, **kwargs: Any):
+    """A frozen dataclass registered as a pytree whose structure includes its class.
+
+    Leaves are the fields declared with ``pytree_node=True`` (the default), the static
+    part is the class and the values of the ``static_field`` fields; ``obj.replace(**kw)``
+    returns a changed copy; ``flax.serialization`` saves and restores the leaves.
+
+    Why not ``flax.struct.dataclass``, which this replaced (2026-12-20): it registers with
+    ``jax.tree_util.register_dataclass``, and in jaxlib 0.10.2 the tree structures of two
+    such classes with the same field names and static values compare *equal*
+    (``tree_structure(SquaredExpARD(..)) == tree_structure(Matern52ARD(..))`` was True),
+    while their hashes differ. ``jit``'s cache finds entries by hash and then trusts that
+    equality, so when two structures happened to share a hash bucket, a function jitted for
+    one kernel ran the program compiled for the other: the Matern log likelihood came back
+    as the squared-exponential one, now and then (the "flaky" Matern test of sessions 8-14,
+    ``tests/test_x64_subset.py``). Structures registered with
+    ``register_pytree_with_keys`` compare their classes, so each class here gets its own.
+    """
+    if cls is None:
+        return functools.partial(dataclass, **kwargs)
+    if "_jaxmdrl_pytree" in cls.__dict__:
+        return cls
+    kwargs.setdefault("frozen", True)
+    cls = dataclasses.dataclass(cls, **kwargs)
+    fields = [f for f in dataclasses.fields(cls)]
+    data = tuple(f.name for f in fields if f.metadata.get("pytree_node", True))
+    meta = tuple(f.name for f in fields if not f.metadata.get("pytree_node", True))
+    keys = tuple(jax.tree_util.GetAttrKey(n) for n in data)
+
+    def flatten(obj):
+        return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
+
+    def flatten_with_keys(obj):
+        return list(zip(keys, (getattr(obj, n) for n in data))), tuple(getattr(obj, n) for n in meta)
+
+    def unflatten(aux, children):
+        # no __init__: rebuilding from leaves (tracers, None, objects) must not re-validate
+        obj = object.__new__(cls)
+        for n, v in zip(data, children):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    def to_state_dict(obj):
+        return {n: serialization.to_state_dict(getattr(obj, n)) for n in data}
+
+    def from_state_dict(obj, state):
+        state = dict(state)
+        missing = [n for n in data if n not in state]
+        if missing:
+            raise ValueError(f"missing field(s) {missing} restoring a {cls.__name__} "
+                             f"at {serialization.current_path()!r}")
+        updates = {n: serialization.from_state_dict(getattr(obj, n), state.pop(n), name=n)
+                   for n in data}
+        if state:
+            raise ValueError(f"unknown field(s) {sorted(state)} restoring a {cls.__name__} "
+                             f"at {serialization.current_path()!r}")
+        return dataclasses.replace(obj, **updates)
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    serialization.register_serialization_state(cls, to_state_dict, from_state_dict)
+    cls.replace = lambda self, **updates: dataclasses.replace(self, **updates)
+    cls._jaxmdrl_pytree = True
+    return cls
 
 
 class UsageError(ValueError):

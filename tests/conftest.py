@@ -8,8 +8,9 @@
 - The suite runs on every core (pytest-xdist, ``-n auto`` in pyproject.toml, whole files
   per worker so module-level caches are shared by a file's tests; measured on the 2-core
   CI machine: a cold run 1,283 s -> 909 s). Each worker gets a compilation cache of its
-  own: concurrent readers of one cache are where tests/test_x64_subset.py saw its one
-  unexplained flake.
+  own. (The cache was long suspected for the one flaky test, tests/test_x64_subset.py;
+  the cause, found 2026-12-20, was jit's in-memory cache confusing pytree classes with
+  the same fields: see ``jaxmdrl.utils.dataclass``.)
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
 - One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook

@@ -1,30 +1,17 @@
-"""The CI-sized subset of the suite (tests marked ``x64``), run again under JAX_ENABLE_X64=1.
+"""The CI-sized subset of the suite (tests marked ``x64``), run again under JAX_ENABLE_X64=1,
+in a fresh process with no persistent compilation cache.
 
-The re-run uses no persistent compilation cache (see the last paragraph). ``test_gp.py::test_posterior_and_lml_match_rw_and_sklearn[matern]``
-failed in 3 of about 15 fresh-clone CI runs on this workplace's shared 2-core machine (twice
-in this float64 re-run, once in the main suite) and in 1 of 15 back-to-back re-runs of the
-subset, each time in a process reading a persistent cache that other processes (here, all
-runs, concurrent ones included) had written: with the posterior mean off by up to 42 %,
-with the full covariance off, and returning the squared-exponential case's log marginal
-likelihood for the Matern kernel (exactly -24.195981, the SE value, against -27.569937;
-mean and variance right). The suite's own code is deterministic here, and neither 40
-rounds of in-process recompilation nor cache reads of the SE and Matern programs in either
-order reproduced it, so the cause (in jaxlib 0.10.2's CPU runtime or its executable cache)
-is not established: this isolation is a mitigation, not a proven fix.
-
-It failed once more (session 10, 2026-12-18) with a cache directory that only this re-run
-had written, the Matern posterior mean again off by up to 42 %: a process reading its own
-entries is enough. The re-run now has no persistent cache at all (its programs are small and
-its fresh directory never served another run, so nothing is lost).
-
-Correction (2026-12-19): until then it was not "none". The re-run is started from a
-pytest-xdist worker and inherits PYTEST_XDIST_WORKER, and tests/conftest.py appended the
-worker's name to JAXMDRL_JAX_CACHE before testing for "off": the re-run read and wrote a
-persistent cache in ./off/gw0 (relative to the working directory), kept from one run to
-the next in a working copy. The session-10 failure "with a cache directory that only this
-re-run had written" was that folder. conftest.py now leaves "off" off; since the Matern
-kernel reads one materialised squared distance (gp/_kernels.py, the same day), whether the
-flake was the cache or XLA's recomputation of the cancelling r2 is not settled.
+History of its one failure, settled 2026-12-20: ``test_gp.py::test_posterior_and_lml_match_
+rw_and_sklearn[matern]`` failed in a few of every 15 or so CI runs (mostly in this re-run),
+returning the squared-exponential case's log marginal likelihood (exactly -24.195981,
+against -27.569937) or a posterior mean off by up to 42 %. Sessions 8-14 blamed the
+persistent compilation cache and isolated it; the failure came back without one. The cause
+was jaxlib 0.10.2's ``register_dataclass`` (behind ``flax.struct.dataclass``): the tree
+structures of ``SquaredExpARD`` and ``Matern52ARD`` (same field names) compared equal
+while hashing differently, so when the two happened to share a bucket of jit's cache, the
+Matern call ran the squared-exponential program; string hashing is salted per process,
+hence the rare, unreproducible failures. Our classes now use ``jaxmdrl.utils.dataclass``,
+whose structures include the class (tests/test_pytrees.py).
 """
 
 import os
