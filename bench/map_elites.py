@@ -79,32 +79,49 @@ def ribs_run(batch: int, evals: int, seed: int = 0, repeats: int = 3):
             "evals_per_cpu_s": float(np.median(cpu_rates))}
 
 
-def cma_me_rows(rec: Recorder, quick: bool) -> None:
+def _ribs_cma(dim: int, grid: tuple, emitters: int, lam: int, iters: int, mae: dict):
+    """pyribs' CMA-ME (``mae`` empty) or CMA-MAE (``mae``: learning_rate, threshold_min;
+    a result archive beside the thresholded one) on the arm; ``(seconds, result archive)``."""
     from ribs.archives import GridArchive
     from ribs.emitters import EvolutionStrategyEmitter
     from ribs.schedulers import Scheduler
 
-    dim, grid, emitters, lam = 100, (40, 40), 5, 37
-    iters = 100 if quick else 1000
-    tess = qd.grid_tessellation(grid, 0.0, 1.0)
-    config = qd.CMAMEConfig(num_emitters=emitters, emitter_batch=lam, sigma0=0.1)
-    state = qd.cma_me_init(tess, np.full(dim, 0.5, np.float32), config)
-    fn = jax.jit(lambda k, s: qd.cma_me_run_chunk(k, s, config, qd.arm, iters))
-    compile_s, run_s, (final, m) = time_compiled(fn, jax.random.key(0), state, repeats=3)
-    archive = GridArchive(solution_dim=dim, dims=grid, ranges=[(0.0, 1.0)] * 2, seed=0)
-    ems = [EvolutionStrategyEmitter(archive, x0=np.full(dim, 0.5), sigma0=0.1, ranker="2imp",
-                                    selection_rule="mu", restart_rule="no_improvement",
+    def grid_archive(**kw):
+        return GridArchive(solution_dim=dim, dims=grid, ranges=[(0.0, 1.0)] * 2, seed=0, **kw)
+
+    archive = grid_archive(**mae)
+    result = grid_archive() if mae else None
+    ems = [EvolutionStrategyEmitter(archive, x0=np.full(dim, 0.5), sigma0=0.1,
+                                    ranker="imp" if mae else "2imp", selection_rule="mu",
+                                    restart_rule="basic" if mae else "no_improvement",
                                     bounds=[(0.0, 1.0)] * dim, batch_size=lam, seed=i)
            for i in range(emitters)]
-    scheduler = Scheduler(archive, ems)
+    scheduler = Scheduler(archive, ems, result_archive=result)
     t0 = time.perf_counter()
     for _ in range(iters):
         sols = scheduler.ask()
         obj, meas = arm_numpy(sols)
         scheduler.tell(obj, meas)
-    ribs_s = time.perf_counter() - t0
+    return time.perf_counter() - t0, (result if mae else archive)
+
+
+def cma_me_rows(rec: Recorder, quick: bool, algorithm: str = "cma-me") -> None:
+    """CMA-ME (or CMA-MAE: learning rate 0.01, threshold_min -pi^2, the arm's lowest
+    fitness) on the 100-D arm against pyribs' (and, for CMA-ME, QDax's; QDax has no CMA-MAE)."""
+    dim, grid, emitters, lam = 100, (40, 40), 5, 37
+    iters = 100 if quick else 1000
+    mae = {} if algorithm == "cma-me" else {"learning_rate": 0.01,
+                                            "threshold_min": -float(np.pi ** 2)}
+    tess = qd.grid_tessellation(grid, 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=emitters, emitter_batch=lam, sigma0=0.1, **mae,
+                            **({"ranker": "improvement_value", "restart": "basic"} if mae
+                               else {}))
+    state = qd.cma_me_init(tess, np.full(dim, 0.5, np.float32), config)
+    fn = jax.jit(lambda k, s: qd.cma_me_run_chunk(k, s, config, qd.arm, iters))
+    compile_s, run_s, (final, m) = time_compiled(fn, jax.random.key(0), state, repeats=3)
+    ribs_s, archive = _ribs_cma(dim, grid, emitters, lam, iters, mae)
     evals = iters * emitters * lam
-    case = f"cma-me-arm-d{dim}-grid{grid[0]}x{grid[1]}-{emitters}x{lam}"
+    case = f"{algorithm}-arm-d{dim}-grid{grid[0]}x{grid[1]}-{emitters}x{lam}"
     rec.row(case, "evals_per_s", "higher", evals / run_s, compile_s=compile_s, peer="ribs",
             peer_value=evals / ribs_s, evals=evals)
     rec.row(case, "coverage", "higher", float(m["coverage"][-1]), peer="ribs",
@@ -112,6 +129,8 @@ def cma_me_rows(rec: Recorder, quick: bool) -> None:
     rec.row(case, "qd_score", "higher", float(m["qd_score"][-1]), peer="ribs",
             peer_value=float(archive.stats.qd_score), evals=evals,
             note="sum of fitness (<= 0) over filled cells; ratio meaningless for negatives")
+    if mae:
+        return
     q = qdax_cma_me_run(dim, grid, emitters, lam, evals)
     if "error" in q:
         rec.row(case, "evals_per_s", "higher", evals / run_s, peer="qdax", peer_value=None,
@@ -304,6 +323,7 @@ def main() -> None:
                 ob["evals_per_s"], compile_s=ob["compile_s"], evals=ob["evals"],
                 ours_evals_per_cpu_s=ob["evals_per_cpu_s"])
     cma_me_rows(rec, args.quick)
+    cma_me_rows(rec, args.quick, "cma-mae")
     if not args.no_hexapod:
         hexapod_rows(rec, args.quick)
     if args.ite or (gpu and not args.quick):

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -468,19 +469,27 @@ def test_resume_refuses_other_settings(tmp_path):
 def test_cma_me_ranks_are_the_two_stage_improvement_rule():
     """New cells first (by fitness), then improvements (by gain), then the rest (by
     gain), invalid last -- pyribs' TwoStageImprovementRanker on the same statuses."""
-    from ribs.emitters.rankers import TwoStageImprovementRanker
+    from ribs.emitters.rankers import ImprovementRanker, TwoStageImprovementRanker
 
-    from jaxmdrl.qd._cma_me import _ranks
+    from jaxmdrl.qd._cma_me import _ranks, _statuses
 
     rng = np.random.default_rng(40)
     L = 37
     elite = np.where(rng.random(L) < 0.3, -np.inf, rng.normal(size=L))
     f = rng.normal(size=L)
     ok = rng.random(L) > 0.1
-    ranks = np.asarray(_ranks(jnp.asarray(f[None]), jnp.asarray(elite[None]),
-                              jnp.asarray(ok[None]), qd.CMAMEConfig()))[0].astype(int)
+    config = qd.CMAMEConfig()
+    st, val = _statuses(jnp.asarray(f), jnp.asarray(elite), jnp.asarray(elite > -np.inf),
+                        jnp.asarray(ok), config)
+
+    def rank(cfg):
+        return np.asarray(_ranks(st[None], val[None], jnp.asarray(f[None]), cfg))[0].astype(int)
+
+    ranks = rank(config)
     status = np.where(~ok, -1, np.where(elite == -np.inf, 2, np.where(f > elite, 1, 0)))
     value = np.where(~ok, -np.inf, np.where(status == 2, f, f - elite))
+    np.testing.assert_array_equal(np.asarray(st), status)
+    np.testing.assert_allclose(np.asarray(val), value, rtol=1e-6)
 
     order, _ = TwoStageImprovementRanker().rank(None, None, None,
                                                 {"status": status, "value": value})
@@ -491,11 +500,106 @@ def test_cma_me_ranks_are_the_two_stage_improvement_rule():
     np.testing.assert_array_equal(value[ours], value[order])
     assert (status[ours] == -1).sum() == (~ok).sum() and np.all(status[ours][-(~ok).sum():] == -1)
     # the optimizing emitter: by fitness alone, invalid last
-    opt = np.asarray(_ranks(jnp.asarray(f[None]), jnp.asarray(elite[None]), jnp.asarray(ok[None]),
-                            qd.CMAMEConfig(ranker="optimizing")))[0].astype(int)
-    by_f = np.argsort(opt)
+    by_f = np.argsort(rank(qd.CMAMEConfig(ranker="optimizing")))
     np.testing.assert_array_equal(f[by_f][:ok.sum()], np.sort(f[ok])[::-1])
     assert not ok[by_f][ok.sum():].any()
+    # CMA-MAE's single stage (pyribs' ImprovementRanker): by value alone, invalid last
+    by_value = np.argsort(rank(qd.CMAMEConfig(ranker="improvement_value")))
+    order, _ = ImprovementRanker().rank(None, None, None, {"status": status, "value": value})
+    np.testing.assert_array_equal(value[by_value], value[order])
+
+
+def test_cma_mae_thresholds_statuses_and_elites_match_pyribs():
+    """CMA-MAE's threshold archive, batch after batch (several candidates per cell, some
+    below threshold_min): statuses, values, the batch threshold rule and the stored
+    candidate equal pyribs' GridArchive(learning_rate, threshold_min).add."""
+    from ribs.archives import GridArchive
+
+    from jaxmdrl.qd._cma_me import _anneal, _statuses
+
+    rng = np.random.default_rng(44)
+    lr, tmin, B, D = 0.2, -1.0, 40, 3
+    tess = qd.grid_tessellation((4, 4), 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=1, emitter_batch=B, learning_rate=lr,
+                            threshold_min=tmin, ranker="improvement_value")
+    th = qd.cma_me_init(tess, jnp.full(D, 0.5), config).thresholds
+    ref = GridArchive(solution_dim=D, dims=(4, 4), ranges=[(0.0, 1.0)] * 2,
+                      learning_rate=lr, threshold_min=tmin)
+    for _ in range(6):
+        g = rng.random((B, D))
+        desc = rng.random((B, 2)) ** 2  # crowd the low cells: many candidates per cell
+        f = rng.normal(0.0, 1.0, B)
+        info = ref.add(g, f, desc)
+        g32, f32, d32 = (jnp.asarray(a, jnp.float32) for a in (g, f, desc))
+        cell = tess.index(d32)
+        ok = jnp.ones(B, bool)
+        status, value = _statuses(f32, th.cells.fitness[cell], th.occupied[cell], ok, config)
+        np.testing.assert_array_equal(np.asarray(status), info["status"])
+        np.testing.assert_allclose(np.asarray(value), info["value"], rtol=1e-5, atol=1e-6)
+        th = _anneal(th, g32, f32, d32, cell, status > 0, config)
+        data = ref.data(["measures", "threshold", "solution"])
+        cells = np.asarray(tess.index(jnp.asarray(data["measures"], jnp.float32)))
+        np.testing.assert_array_equal(np.flatnonzero(np.asarray(th.occupied)), np.sort(cells))
+        np.testing.assert_allclose(np.asarray(th.cells.fitness)[cells], data["threshold"],
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(th.cells.genotypes)[cells], data["solution"],
+                                   rtol=1e-6)
+        empty = ~np.asarray(th.occupied)
+        assert np.all(np.asarray(th.cells.fitness)[empty] == tmin)
+
+
+def test_cma_mae_arm_matches_pyribs():
+    """CMA-MAE (learning rate 0.01, threshold_min = -pi^2, the arm's lowest fitness,
+    single-stage improvement ranking, basic restarts) on the 100-D arm, 5 x 37 x 100
+    iterations: the best-per-cell archive's coverage and QD score at least pyribs' CMA-MAE
+    on the same settings (two seeds each; measured 0.584 / 0.611 and -258 / -249 against
+    0.586 / 0.559 and -274 / -248), and its elites are what the arm gives them."""
+    from ribs.archives import GridArchive
+    from ribs.emitters import EvolutionStrategyEmitter
+    from ribs.schedulers import Scheduler
+
+    D, iters, tmin = 100, 100, -float(np.pi ** 2)
+    tess = qd.grid_tessellation((40, 40), 0.0, 1.0)
+    config = qd.CMAMEConfig(num_emitters=5, emitter_batch=37, sigma0=0.1, learning_rate=0.01,
+                            threshold_min=tmin, ranker="improvement_value", restart="basic")
+    ours, theirs = [], []
+    for seed in (0, 1):
+        s, m = qd.cma_me_run_chunk(jax.random.key(seed), qd.cma_me_init(tess, jnp.full(D, 0.5),
+                                                                         config),
+                                   config, qd.arm, iters)
+        filled = np.asarray(s.archive.filled)
+        f, _, _ = qd.arm(s.archive.genotypes)
+        np.testing.assert_allclose(np.asarray(f)[filled], np.asarray(s.archive.fitness)[filled],
+                                   rtol=1e-5, atol=1e-6)
+        # every threshold lies between threshold_min and its cell's best fitness
+        t = np.asarray(s.thresholds.cells.fitness)
+        occ = np.asarray(s.thresholds.occupied)
+        assert np.all(t[occ] > tmin) and np.all(t[occ] <= np.asarray(s.archive.fitness)[occ] + 1e-6)
+        assert np.all(filled[occ])
+        ours.append((float(m["coverage"][-1]), float(m["qd_score"][-1])))
+        # the driver checkpoints the state as one flax blob: the thresholds travel too
+        init = qd.cma_me_init(tess, jnp.full(D, 0.5), config)
+        back = flax.serialization.from_bytes(init, flax.serialization.to_bytes(s))
+        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(back)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        archive = GridArchive(solution_dim=D, dims=(40, 40), ranges=[(0.0, 1.0)] * 2, seed=seed,
+                              learning_rate=0.01, threshold_min=tmin)
+        result = GridArchive(solution_dim=D, dims=(40, 40), ranges=[(0.0, 1.0)] * 2, seed=seed)
+        emitters = [EvolutionStrategyEmitter(archive, x0=np.full(D, 0.5), sigma0=0.1,
+                                             ranker="imp", selection_rule="mu",
+                                             restart_rule="basic", bounds=[(0.0, 1.0)] * D,
+                                             batch_size=37, seed=10 * seed + i)
+                    for i in range(5)]
+        scheduler = Scheduler(archive, emitters, result_archive=result)
+        for _ in range(iters):
+            sols = scheduler.ask()
+            fr, dr, _ = qd.arm(jnp.asarray(sols))
+            scheduler.tell(np.asarray(fr), np.asarray(dr))
+        theirs.append((result.stats.coverage, result.stats.qd_score))
+    cov, score = np.mean(ours, axis=0)
+    cov_ref, score_ref = np.mean(theirs, axis=0)
+    assert cov >= cov_ref - 0.02, (ours, theirs)
+    assert score >= score_ref - 0.25 * abs(score_ref), (ours, theirs)
 
 
 def test_cma_me_arm_100d_matches_ribs_and_beats_map_elites():

@@ -42,14 +42,22 @@ def add_arguments(p) -> None:
                    help="hexapod physics: the XML's solver settings, or the GPU preset "
                         "(3/4 Newton iterations, frictionless torso contact; ~1.4x on an H100)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--algorithm", choices=("map-elites", "cma-me"), default="map-elites",
+    p.add_argument("--algorithm", choices=("map-elites", "cma-me", "cma-mae"),
+                   default="map-elites",
                    help="cma-me: Fontaine et al. 2020's CMA-ES improvement emitters (--batch "
                         "is split into --emitters x --emitter-batch) instead of variation "
-                        "operators")
+                        "operators; cma-mae: CMA-MAE (Fontaine & Nikolaidis 2023), the same "
+                        "emitters ranked against annealed cell thresholds")
     p.add_argument("--emitter-batch", type=int, default=32,
                    help="cma-me: candidates per emitter per iteration (CMA-ES lambda)")
     p.add_argument("--sigma0", type=float, default=0.1,
                    help="cma-me: initial and restart step size (genotypes in [0, 1])")
+    p.add_argument("--learning-rate", type=float, default=0.01,
+                   help="cma-mae: the archive learning rate in (0, 1] (the paper's 0.01)")
+    p.add_argument("--threshold-min", type=float, default=None,
+                   help="cma-mae: threshold of an empty cell (default: the task's lowest "
+                        "fitness, minus its QD offset: -1 m for hexapod-duty, -pi for "
+                        "hexapod-xy)")
     p.add_argument("--variation", choices=("isoline", "gaussian", "sampled"), default="isoline",
                    help="iso+line-DD, Gaussian mutation, or Cully et al. 2015's operator "
                         "(Sferes2 gen::Sampled: genes on --values levels, each redrawn with "
@@ -120,16 +128,26 @@ def run(args) -> int:
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
-    if args.algorithm == "cma-me":
+    check(args.threshold_min is None or args.algorithm == "cma-mae",
+          "--threshold-min applies to --algorithm cma-mae only")
+    mae = {}
+    if args.algorithm in ("cma-me", "cma-mae"):
         check(args.emitter_batch >= 2, f"--emitter-batch must be >= 2, got {args.emitter_batch}")
         check(args.sigma0 > 0, f"--sigma0 must be > 0, got {args.sigma0}")
         check(args.epsilon is None, "--epsilon applies to --algorithm map-elites only (CMA-ME "
                                     "keeps the strict-improvement archive)")
         check(batch >= args.emitter_batch,
               f"--batch {batch} is below --emitter-batch {args.emitter_batch}")
+        if args.algorithm == "cma-mae":
+            check(0.0 < args.learning_rate <= 1.0,
+                  f"--learning-rate must be in (0, 1], got {args.learning_rate}")
+            tmin = -spec["qd_offset"] if args.threshold_min is None else args.threshold_min
+            check(math.isfinite(tmin), f"--threshold-min must be finite, got {tmin}")
+            mae = dict(learning_rate=args.learning_rate, threshold_min=tmin,
+                       ranker="improvement_value", restart="basic")
         config = qd.CMAMEConfig(num_emitters=batch // args.emitter_batch,
                                 emitter_batch=args.emitter_batch, sigma0=args.sigma0,
-                                qd_offset=spec["qd_offset"])
+                                qd_offset=spec["qd_offset"], **mae)
         batch = config.batch_size  # a whole number of emitters
         init_state = qd.cma_me_init(tess, np.full(GENOTYPE_DIM, 0.5, np.float32), config)
     else:
@@ -172,6 +190,8 @@ def run(args) -> int:
             "config": {"task": args.task, "evals": args.evals, "batch": batch, "chunk": chunk,
                        "backend": backend, "algorithm": args.algorithm,
                        "emitter_batch": args.emitter_batch, "sigma0": args.sigma0,
+                       "learning_rate": config.learning_rate if mae else None,
+                       "threshold_min": config.threshold_min if mae else None,
                        "variation": args.variation,
                        "iso_sigma": args.iso_sigma, "line_sigma": args.line_sigma,
                        "sigma": args.sigma, "mutation_rate": args.mutation_rate,

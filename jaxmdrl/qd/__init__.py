@@ -13,7 +13,8 @@
 - CMA-ME (Fontaine et al. 2020): :class:`CMAMEConfig`, :class:`CMAMEState`,
   :func:`cma_me_init`, :func:`cma_me_ask`, :func:`cma_me_tell`, :func:`cma_me_step`,
   :func:`cma_me_run_chunk`: E CMA-ES emitters (improvement or optimizing ranking) over the
-  same archives.
+  same archives; CMA-MAE (Fontaine & Nikolaidis 2023) is ``CMAMEConfig(learning_rate=,
+  threshold_min=)``, its annealed thresholds a :class:`ThresholdArchive`.
 - Driver: :func:`run_map_elites` (chunks, progress bar, atomic checkpoints, bit-for-bit
   resume, host-side evaluation), :func:`save_archive`, :func:`load_archive`.
 - Test function: :func:`arm` (planar arm).
@@ -22,8 +23,8 @@
 from jaxmdrl.qd._archive import (CVTTessellation, GridTessellation, MapElitesArchive,
                                  archive_init, archive_insert, archive_metrics,
                                  cvt_tessellation, grid_tessellation)
-from jaxmdrl.qd._cma_me import (CMAMEConfig, CMAMEState, cma_me_ask, cma_me_init,
-                                cma_me_run_chunk, cma_me_step, cma_me_tell)
+from jaxmdrl.qd._cma_me import (CMAMEConfig, CMAMEState, ThresholdArchive, cma_me_ask,
+                                cma_me_init, cma_me_run_chunk, cma_me_step, cma_me_tell)
 from jaxmdrl.qd._driver import MapElitesResult, load_archive, run_map_elites, save_archive
 from jaxmdrl.qd._map_elites import (MapElitesConfig, MapElitesState, ask, make_run_chunk,
                                     map_elites_init, run_chunk, step, tell)
@@ -38,4 +39,6 @@ __all__ = [
     "MapElitesConfig", "MapElitesState", "ask", "make_run_chunk", "map_elites_init",
     "run_chunk", "step", "tell", "arm", "gaussian_mutation", "isoline_variation",
     "sampled_genotypes", "sampled_mutation", "select_uniform", "uniform_genotypes",
+    "CMAMEConfig", "CMAMEState", "ThresholdArchive", "cma_me_ask", "cma_me_init",
+    "cma_me_run_chunk", "cma_me_step", "cma_me_tell",
 ]

@@ -12,6 +12,20 @@ its candidates' effect on the archive, not their fitness:
   (negative) gain; invalid candidates last.
 - ``ranker="optimizing"`` (the paper's optimizing emitter): by fitness alone.
 
+- ``ranker="improvement_value"`` (pyribs' ``"imp"``, CMA-MAE's): by ``f - t`` alone,
+  where ``t`` is the cell's threshold (below).
+
+CMA-MAE (Fontaine & Nikolaidis, "Covariance Matrix Adaptation MAP-Annealing", GECCO 2023)
+is the same loop with ``learning_rate < 1`` and a finite ``threshold_min``: the emitters
+see a second archive whose cells hold an acceptance threshold ``t`` (``threshold_min`` while
+empty) instead of the elite's fitness; a candidate enters it when ``f > t``, and the
+threshold of a cell that ``n`` candidates of the batch entered moves towards their mean,
+``t <- (1 - a)^n t + (1 - (1 - a)^n) mean(f)`` (the paper's batch rule, as in pyribs).
+So a cell stops attracting an emitter gradually, not at its first elite. The archive the
+run returns (``state.archive``) keeps the best candidate per cell, as in CMA-ME; restarts
+draw from the threshold archive, as pyribs' emitters draw from the archive they rank
+against. ``learning_rate = 1`` with ``threshold_min = -inf`` is CMA-ME itself.
+
 The CMA-ES update sees only these ranks (rank-based weights, the top half recombined).
 An emitter restarts from a uniformly chosen elite with step size ``sigma0`` when none of
 its candidates found an empty cell or beat its cell's elite as the archive stood before
@@ -40,6 +54,9 @@ from jaxmdrl.qd._variation import select_uniform
 from jaxmdrl.utils import check, dataclass, static_field
 
 
+RANKERS = ("improvement", "improvement_value", "optimizing")
+
+
 @dataclass
 class CMAMEConfig:
     """Static configuration (changing any field recompiles).
@@ -47,9 +64,12 @@ class CMAMEConfig:
     num_emitters: E. emitter_batch: L, candidates per emitter per iteration (CMA-ES
     lambda). sigma0: initial / restart step size (genotype units). low,
     high: genotype box (CMA-ES' smooth bound transformation keeps candidates inside).
-    ranker: ``"improvement"`` or ``"optimizing"``. restart: ``"no_improvement"`` (the
-    paper's) or ``"basic"`` (only CMA-ES' stopping criteria; pyribs' names). qd_offset: as
-    :class:`MapElitesConfig`.
+    ranker: ``"improvement"``, ``"improvement_value"`` or ``"optimizing"``. restart:
+    ``"no_improvement"`` (the paper's) or ``"basic"`` (only CMA-ES' stopping criteria;
+    pyribs' names). qd_offset: as :class:`MapElitesConfig`. learning_rate, threshold_min:
+    CMA-MAE's archive learning rate ``a`` in [0, 1] and the threshold of an empty cell
+    (the defaults, 1 and -inf, are CMA-ME; the paper's CMA-MAE: 0.01 and the lowest fitness
+    of the domain, with ``ranker="improvement_value", restart="basic"``).
     """
 
     num_emitters: int = static_field(default=5)
@@ -60,18 +80,30 @@ class CMAMEConfig:
     ranker: str = static_field(default="improvement")
     restart: str = static_field(default="no_improvement")
     qd_offset: float = static_field(default=0.0)
+    learning_rate: float = static_field(default=1.0)
+    threshold_min: float = static_field(default=-float("inf"))
 
     @property
     def batch_size(self) -> int:
         return self.num_emitters * self.emitter_batch
+
+    @property
+    def annealing(self) -> bool:
+        """CMA-MAE: a threshold archive beside the elites (``threshold_min`` finite)."""
+        return self.threshold_min > -float("inf")
 
     def validate(self) -> "CMAMEConfig":
         check(self.num_emitters >= 1, f"num_emitters must be >= 1, got {self.num_emitters}")
         check(self.emitter_batch >= 2, f"emitter_batch must be >= 2, got {self.emitter_batch}")
         check(self.sigma0 > 0, f"sigma0 must be > 0, got {self.sigma0}")
         check(self.high > self.low, f"need high > low, got {self.low}, {self.high}")
-        check(self.ranker in ("improvement", "optimizing"),
-              f"ranker must be 'improvement' or 'optimizing', got {self.ranker!r}")
+        check(self.ranker in RANKERS, f"ranker must be one of {RANKERS}, got {self.ranker!r}")
+        check(0.0 <= self.learning_rate <= 1.0,
+              f"learning_rate must be in [0, 1], got {self.learning_rate}")
+        check(self.annealing or self.learning_rate == 1.0,
+              f"learning_rate {self.learning_rate} < 1 is CMA-MAE and needs a finite "
+              "threshold_min (e.g. the lowest fitness the task can give)")
+        check(self.threshold_min < float("inf"), "threshold_min must be < inf")
         check(self.restart in ("no_improvement", "basic"),
               f"restart must be 'no_improvement' or 'basic', got {self.restart!r}")
         return self
@@ -91,15 +123,27 @@ def _es_config(config: CMAMEConfig, dim: int) -> cmaes.CMAESConfig:
 
 
 @dataclass
+class ThresholdArchive:
+    """CMA-MAE's archive: ``cells`` (a :class:`MapElitesArchive` whose ``fitness [C]``
+    holds each cell's threshold, ``threshold_min`` while empty, and whose genotypes are
+    the best candidates of the batches that crossed it) and ``occupied [C]`` bool."""
+
+    cells: MapElitesArchive
+    occupied: jax.Array
+
+
+@dataclass
 class CMAMEState:
-    """archive; emitters (a :class:`jaxmdrl.cmaes.CMAESState` with leaves ``[E, ...]``);
-    iteration, evals (int32); restarts ``[E]`` int32 (restarts of each emitter so far)."""
+    """archive (the best candidate per cell); emitters (a :class:`jaxmdrl.cmaes.CMAESState`
+    with leaves ``[E, ...]``); iteration, evals (int32); restarts ``[E]`` int32 (restarts
+    of each emitter so far); thresholds: a :class:`ThresholdArchive` (CMA-MAE) or None."""
 
     archive: MapElitesArchive
     emitters: cmaes.CMAESState
     iteration: jax.Array
     evals: jax.Array
     restarts: jax.Array
+    thresholds: ThresholdArchive | None = None
 
 
 def _fresh_emitters(x0, config: CMAMEConfig):
@@ -117,8 +161,12 @@ def cma_me_init(tessellation, x0, config: CMAMEConfig) -> CMAMEState:
     archive = archive_init(tessellation, x0.shape[0], x0.dtype)
     emitters = _fresh_emitters(jnp.broadcast_to(x0, (config.num_emitters,) + x0.shape), config)
     zero = jnp.zeros((), jnp.int32)
+    thresholds = None
+    if config.annealing:
+        cells = archive.replace(fitness=jnp.full_like(archive.fitness, config.threshold_min))
+        thresholds = ThresholdArchive(cells, jnp.zeros(archive.fitness.shape, bool))
     return CMAMEState(archive, emitters, zero, zero,
-                      jnp.zeros((config.num_emitters,), jnp.int32))
+                      jnp.zeros((config.num_emitters,), jnp.int32), thresholds)
 
 
 def cma_me_ask(key: jax.Array, state: CMAMEState, config: CMAMEConfig):
@@ -129,19 +177,48 @@ def cma_me_ask(key: jax.Array, state: CMAMEState, config: CMAMEConfig):
     return X.reshape(-1, X.shape[-1]), state.replace(emitters=emitters)
 
 
-def _ranks(fitness, elite, ok, config: CMAMEConfig):
+def _statuses(fitness, threshold, occupied, ok, config: CMAMEConfig):
+    """pyribs' add statuses and values of candidates ``[B]`` against their cells' current
+    ``threshold`` (the elite's fitness in CMA-ME) and ``occupied``: status 2 = a new cell,
+    1 = beats the threshold, 0 = does not, -1 = not eligible; value ``f - t``, with ``t``
+    of a new cell 0 in CMA-ME (the value is ``f``) and ``threshold_min`` in CMA-MAE."""
+    t_new = config.threshold_min if config.annealing else 0.0
+    t = jnp.where(occupied, threshold, config.threshold_min)
+    crosses = ok & (fitness > t)
+    status = jnp.where(~ok, -1, jnp.where(crosses & ~occupied, 2, jnp.where(crosses, 1, 0)))
+    value = jnp.where(ok, fitness - jnp.where(occupied, threshold, t_new), -jnp.inf)
+    return status, value
+
+
+def _ranks(status, value, fitness, config: CMAMEConfig):
     """CMA-ES 'fitness' of each candidate ``[E, L]``: its rank, 0 = best (minimised)."""
+    ok = status >= 0
     if config.ranker == "optimizing":
+        stage, value = jnp.where(ok, 0, 1), jnp.where(ok, fitness, -jnp.inf)
+    elif config.ranker == "improvement_value":
         stage = jnp.where(ok, 0, 1)
-        value = jnp.where(ok, fitness, -jnp.inf)
-    else:
-        new = ok & (elite == -jnp.inf)
-        better = ok & ~new & (fitness > elite)
-        stage = jnp.where(new, 0, jnp.where(better, 1, jnp.where(ok, 2, 3)))
-        value = jnp.where(new, fitness, jnp.where(ok, fitness - elite, -jnp.inf))
+    else:  # two stages: new cells, then improvements, then the rest, then invalid
+        stage = 2 - status
     # lexicographic: stage ascending, then value descending (the last key is the primary)
     order = jax.vmap(lambda v, s: jnp.lexsort((-v, s)))(value, stage)
     return jnp.argsort(order, axis=-1).astype(fitness.dtype)  # rank = inverse permutation
+
+
+def _anneal(thresholds: ThresholdArchive, genotypes, fitness, descriptors, cell, crosses,
+            config: CMAMEConfig) -> ThresholdArchive:
+    """Insert the candidates that cross their cell's threshold (the best per cell keeps
+    its genotype) and move each threshold by the batch rule."""
+    cells = thresholds.cells
+    c = cells.num_cells
+    target = jnp.where(crosses, cell, c)
+    n = jnp.zeros((c,), fitness.dtype).at[target].add(1.0, mode="drop")
+    total = jnp.zeros((c,), fitness.dtype).at[target].add(fitness, mode="drop")
+    # archive_insert with the thresholds as fitness keeps the best crossing candidate
+    inserted_cells, _ = archive_insert(cells, genotypes, fitness, descriptors, crosses)
+    ratio = (1.0 - jnp.asarray(config.learning_rate, fitness.dtype)) ** n
+    t = jnp.where(n > 0, ratio * cells.fitness + (1.0 - ratio) * total / jnp.maximum(n, 1.0),
+                  cells.fitness)
+    return ThresholdArchive(inserted_cells.replace(fitness=t), thresholds.occupied | (n > 0))
 
 
 def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness: jax.Array,
@@ -154,10 +231,17 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     fitness = fitness.astype(archive.fitness.dtype)
     ok = eligible(fitness, descriptors, valid)
     cell = archive.tessellation.index(descriptors)
-    elite = jnp.where(ok, archive.fitness[jnp.clip(cell, 0, archive.num_cells - 1)], -jnp.inf)
+    inside = jnp.clip(cell, 0, archive.num_cells - 1)
+    ranked = archive if state.thresholds is None else state.thresholds.cells
+    occupied = archive.filled if state.thresholds is None else state.thresholds.occupied
+    status, value = _statuses(fitness, ranked.fitness[inside], occupied[inside], ok, config)
     new_archive, inserted = archive_insert(archive, genotypes, fitness, descriptors, ok)
-    improves = (ok & (fitness > elite)).reshape(E, L)  # new cell or better than its elite
-    ranks = _ranks(fitness.reshape(E, L), elite.reshape(E, L), ok.reshape(E, L), config)
+    thresholds = None
+    if state.thresholds is not None:
+        thresholds = _anneal(state.thresholds, genotypes, fitness, descriptors, cell,
+                             status > 0, config)
+    improves = (status > 0).reshape(E, L)  # a new cell or above its cell's threshold
+    ranks = _ranks(status.reshape(E, L), value.reshape(E, L), fitness.reshape(E, L), config)
     es = _es_config(config, genotypes.shape[-1])
     # On a CPU, lax.map, not vmap: CMA-ES refreshes the eigendecomposition of C only every
     # few generations (a lax.cond), and under vmap that cond becomes a select that computes
@@ -171,9 +255,10 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     due = emitters.stop != 0
     if config.restart == "no_improvement":
         due = due | ~jnp.any(improves, axis=1)
-    parents = select_uniform(key, new_archive.filled, (E,))
-    x0 = jnp.where(jnp.any(new_archive.filled), new_archive.genotypes[parents],
-                   state.emitters.x0)
+    pool, pool_filled = ((new_archive, new_archive.filled) if thresholds is None
+                         else (thresholds.cells, thresholds.occupied))
+    parents = select_uniform(key, pool_filled, (E,))
+    x0 = jnp.where(jnp.any(pool_filled), pool.genotypes[parents], state.emitters.x0)
     fresh = _fresh_emitters(x0, config)
     emitters = jax.tree.map(
         lambda a, b: jnp.where(due.reshape((E,) + (1,) * (a.ndim - 1)), a, b), fresh, emitters)
@@ -182,7 +267,7 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     metrics["restarts"] = jnp.sum(due.astype(jnp.int32))
     new = CMAMEState(new_archive, emitters, state.iteration + 1,
                      state.evals + jnp.int32(genotypes.shape[0]),
-                     state.restarts + due.astype(jnp.int32))
+                     state.restarts + due.astype(jnp.int32), thresholds)
     return new, metrics
 
 
