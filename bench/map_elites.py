@@ -138,7 +138,8 @@ def cma_me_rows(rec: Recorder, quick: bool, algorithm: str = "cma-me") -> None:
         return
     note = ("qdax's CMAPoolEmitter of CMAImprovementEmitters: one emitter of the pool per "
             "iteration (lam per iteration), unbounded genotypes clipped to [0, 1] for "
-            "evaluation")
+            f"evaluation; medians over 5 seeds, coverage per seed {q['coverage_per_seed']}, "
+            f"QD score per seed {[round(v, 2) for v in q['qd_score_per_seed']]}")
     rec.row(case, "evals_per_s", "higher", evals / run_s, compile_s=compile_s, peer="qdax",
             peer_value=q["evals_per_s"], peer_compile_s=q["compile_s"], evals=evals,
             peer_evals=q["evals"], note=note)
@@ -148,7 +149,8 @@ def cma_me_rows(rec: Recorder, quick: bool, algorithm: str = "cma-me") -> None:
             peer_value=q["qd_score"], evals=evals, peer_evals=q["evals"])
 
 
-def _qdax(make_emitter, grid: tuple, init_genotypes, evals: int, batch: int, clip: bool):
+def _qdax(make_emitter, grid: tuple, init_genotypes, evals: int, batch: int, clip: bool,
+          seed: int = 0):
     """The harness both QDax peers share: QDax's MAPElites on the arm over a grid of
     ``grid`` cells, with the emitter ``make_emitter(centroids)`` (QDax imports inside it),
     initialised with ``init_genotypes(key)`` and run as one jitted scan of ``evals //
@@ -173,7 +175,7 @@ def _qdax(make_emitter, grid: tuple, init_genotypes, evals: int, batch: int, cli
 
         me = MAPElites(scoring_function=scoring, emitter=make_emitter(centroids),
                        metrics_function=partial(default_qd_metrics, qd_offset=0.0))
-        key_init, key_g, key_run = jax.random.split(jax.random.key(0), 3)
+        key_init, key_g, key_run = jax.random.split(jax.random.key(seed), 3)
         repertoire, emitter_state, _ = me.init(init_genotypes(key_g), centroids, key_init)
         iters = max(1, evals // batch - 1)
 
@@ -194,8 +196,11 @@ def _qdax(make_emitter, grid: tuple, init_genotypes, evals: int, batch: int, cli
             "evals": iters * batch, "version": getattr(qdax, "__version__", None)}
 
 
-def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
-    """QDax's CMA-ME (a pool of improvement emitters, one per iteration, no bounds)."""
+def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int,
+                    seeds: int = 5):
+    """QDax's CMA-ME (a pool of improvement emitters, one per iteration, no bounds), over
+    ``seeds`` seeds: its coverage swings from seed to seed (0.38-0.76 on the 100-D arm),
+    so the medians are reported, with every seed's values."""
     def make_emitter(centroids):
         from qdax.core.emitters.cma_improvement_emitter import CMAImprovementEmitter
         from qdax.core.emitters.cma_pool_emitter import CMAPoolEmitter
@@ -203,8 +208,15 @@ def qdax_cma_me_run(dim: int, grid: tuple, emitters: int, lam: int, evals: int):
         return CMAPoolEmitter(num_states=emitters, emitter=CMAImprovementEmitter(
             batch_size=lam, genotype_dim=dim, centroids=centroids, sigma_g=0.1))
 
-    return _qdax(make_emitter, grid, lambda key: jax.numpy.full((lam, dim), 0.5), evals, lam,
-                 clip=True)
+    runs = [_qdax(make_emitter, grid, lambda key: jax.numpy.full((lam, dim), 0.5), evals, lam,
+                  clip=True, seed=s) for s in range(seeds)]
+    if "error" in runs[0]:
+        return runs[0]
+    out = dict(runs[0])
+    for k in ("evals_per_s", "coverage", "qd_score"):
+        out[k] = float(np.median([r[k] for r in runs]))
+        out[k + "_per_seed"] = [r[k] for r in runs]
+    return out
 
 
 def qdax_run(batch: int, evals: int):
