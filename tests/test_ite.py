@@ -267,31 +267,23 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
     assert json.loads(js.read_text())["config"]["variation"] == "sampled"
     assert cli_main(["map-elites", "--evals", "8", "--variation", "sampled",
                      "--mutation-rate", "1.5", "--out", str(tmp_path / "bad.npz")]) == 2
-    # CMA-ME: 3 emitters x 8, the emitters' state in the checkpoint, a consistent map
-    assert cli_main(["map-elites", "--evals", "48", "--batch", "24", "--backend", "native",
-                     "--algorithm", "cma-me", "--emitter-batch", "8", "--out", str(out),
-                     "--json", str(js), "--no-progress"]) == 0
-    state, meta, arrays = qd.load_archive(str(out))
-    a = state.archive
-    filled = np.asarray(a.filled)
-    assert "state_blob" in arrays and int(state.evals) == 48 and filled.sum() > 0
-    np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
-                                  np.flatnonzero(filled))
-    assert json.loads(js.read_text())["config"]["algorithm"] == "cma-me"
+    # CMA-ME and CMA-MAE (thresholds from -1 m, the task's QD offset): 3 emitters x 8, the
+    # emitters' state in the checkpoint, every elite in its own cell
+    for algorithm in ("cma-me", "cma-mae"):
+        assert cli_main(["map-elites", "--evals", "48", "--batch", "24", "--backend", "native",
+                         "--algorithm", algorithm, "--emitter-batch", "8", "--out", str(out),
+                         "--json", str(js), "--no-progress"]) == 0
+        state, meta, arrays = qd.load_archive(str(out))
+        a = state.archive
+        filled = np.asarray(a.filled)
+        assert "state_blob" in arrays and int(state.evals) == 48 and filled.sum() > 0
+        np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
+                                      np.flatnonzero(filled))
+        cfg = json.loads(js.read_text())["config"]
+        assert cfg["algorithm"] == algorithm
+    assert (cfg["learning_rate"], cfg["threshold_min"]) == (0.01, -1.0)
     assert cli_main(["map-elites", "--evals", "8", "--algorithm", "cma-me", "--epsilon", "0.05",
                      "--out", str(tmp_path / "bad.npz")]) == 2
-    # CMA-MAE: thresholds from -1 m (the task's QD offset), every elite still its cell's own
-    assert cli_main(["map-elites", "--evals", "48", "--batch", "24", "--backend", "native",
-                     "--algorithm", "cma-mae", "--emitter-batch", "8", "--out", str(out),
-                     "--json", str(js), "--no-progress"]) == 0
-    state, _, _ = qd.load_archive(str(out))
-    a = state.archive
-    filled = np.asarray(a.filled)
-    assert int(state.evals) == 48 and filled.sum() > 0
-    np.testing.assert_array_equal(np.asarray(a.tessellation.index(a.descriptors))[filled],
-                                  np.flatnonzero(filled))
-    cfg = json.loads(js.read_text())["config"]
-    assert (cfg["algorithm"], cfg["learning_rate"], cfg["threshold_min"]) == ("cma-mae", 0.01, -1.0)
     for bad in (["--algorithm", "cma-mae", "--learning-rate", "0"],
                 ["--algorithm", "cma-mae", "--threshold-min=-inf"],
                 ["--threshold-min=-1"]):  # map-elites has no thresholds

@@ -36,7 +36,11 @@ elite, only the best of them is kept) or when one of CMA-ES' own stopping criter
 Glossary: E emitters, L candidates per emitter (lam), B = E L batch, D genotype dims.
 Everything is pure: ``cma_me_init``, ``cma_me_ask``, ``cma_me_tell``, ``cma_me_step``
 (a ``lax.scan`` body) and ``cma_me_run_chunk`` (K iterations in one compiled call);
-``vmap`` over keys runs replicates.
+``vmap`` over keys runs replicates. A vmapped replicate is a valid run of its key, not a
+bit-for-bit copy of that key run alone: after CMA-ES's first update an emitter's
+covariance has many equal eigenvalues, and the batched eigendecomposition returns another,
+equally valid, eigenbasis of them (measured on the arm: the same eigenvalues, eigenvectors
+apart by up to 1.1), so the emitters sample other candidates of the same distribution.
 """
 
 from __future__ import annotations
