@@ -662,6 +662,12 @@ def test_cma_me_restarts_and_bad_config():
     assert int(s_basic.restarts.sum()) < int(s.restarts.sum())
     with pytest.raises(ValueError, match="ranker"):
         qd.CMAMEConfig(ranker="imp").validate()
+    with pytest.raises(ValueError, match="finite threshold_min"):
+        qd.CMAMEConfig(learning_rate=0.5).validate()
+    mae = qd.CMAMEConfig(num_emitters=3, emitter_batch=8, learning_rate=0.1, threshold_min=-1.0)
+    with pytest.raises(ValueError, match="disagree"):  # a CMA-ME state told as CMA-MAE
+        qd.cma_me_run_chunk(jax.random.key(0), qd.cma_me_init(tess, x0, qd.CMAMEConfig(
+            num_emitters=3, emitter_batch=8)), mae, qd.arm, 1)
 
 
 def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):

@@ -231,6 +231,9 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     restart the emitters that are due; returns ``(state, metrics)`` (coverage, qd_score,
     max_fitness, inserted, restarts: emitters restarted this iteration)."""
     E, L = config.num_emitters, config.emitter_batch
+    check((state.thresholds is not None) == config.annealing,
+          "this state and config disagree on CMA-MAE's thresholds: build the state with "
+          "cma_me_init(..., config) of the same config")
     archive = state.archive
     fitness = fitness.astype(archive.fitness.dtype)
     ok = eligible(fitness, descriptors, valid)
