@@ -110,12 +110,12 @@ def cma_me_rows(rec: Recorder, quick: bool, algorithm: str = "cma-me") -> None:
     fitness) on the 100-D arm against pyribs' (and, for CMA-ME, QDax's; QDax has no CMA-MAE)."""
     dim, grid, emitters, lam = 100, (40, 40), 5, 37
     iters = 100 if quick else 1000
-    mae = {} if algorithm == "cma-me" else {"learning_rate": 0.01,
-                                            "threshold_min": -float(np.pi ** 2)}
     tess = qd.grid_tessellation(grid, 0.0, 1.0)
-    config = qd.CMAMEConfig(num_emitters=emitters, emitter_batch=lam, sigma0=0.1, **mae,
-                            **({"ranker": "improvement_value", "restart": "basic"} if mae
-                               else {}))
+    shape = dict(num_emitters=emitters, emitter_batch=lam, sigma0=0.1)
+    config = (qd.CMAMEConfig(**shape) if algorithm == "cma-me"
+              else qd.CMAMEConfig.cma_mae(-float(np.pi ** 2), **shape))
+    mae = ({"learning_rate": config.learning_rate, "threshold_min": config.threshold_min}
+           if config.annealing else {})
     state = qd.cma_me_init(tess, np.full(dim, 0.5, np.float32), config)
     fn = jax.jit(lambda k, s: qd.cma_me_run_chunk(k, s, config, qd.arm, iters))
     compile_s, run_s, (final, m) = time_compiled(fn, jax.random.key(0), state, repeats=3)

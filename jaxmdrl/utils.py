@@ -55,7 +55,7 @@ def dataclass(cls=None, **kwargs: Any):
         return cls
     kwargs.setdefault("frozen", True)
     cls = dataclasses.dataclass(cls, **kwargs)
-    fields = [f for f in dataclasses.fields(cls)]
+    fields = dataclasses.fields(cls)
     data = tuple(f.name for f in fields if f.metadata.get("pytree_node", True))
     meta = tuple(f.name for f in fields if not f.metadata.get("pytree_node", True))
     keys = tuple(jax.tree_util.GetAttrKey(n) for n in data)
@@ -64,7 +64,8 @@ def dataclass(cls=None, **kwargs: Any):
         return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
 
     def flatten_with_keys(obj):
-        return list(zip(keys, (getattr(obj, n) for n in data))), tuple(getattr(obj, n) for n in meta)
+        leaves, aux = flatten(obj)
+        return list(zip(keys, leaves)), aux
 
     def unflatten(aux, children):
         # no __init__: rebuilding from leaves (tracers, None, objects) must not re-validate

@@ -286,7 +286,7 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
                      "--out", str(tmp_path / "bad.npz")]) == 2
     for bad in (["--algorithm", "cma-mae", "--learning-rate", "0"],
                 ["--algorithm", "cma-mae", "--threshold-min=-inf"],
-                ["--threshold-min=-1"]):  # map-elites has no thresholds
+                ["--threshold-min=-1"], ["--learning-rate", "0.1"]):  # map-elites has none
         assert cli_main(["map-elites", "--evals", "8", *bad,
                          "--out", str(tmp_path / "bad.npz")]) == 2, bad
 

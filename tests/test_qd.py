@@ -560,8 +560,9 @@ def test_cma_mae_arm_matches_pyribs():
 
     D, iters, tmin = 100, 100, -float(np.pi ** 2)
     tess = qd.grid_tessellation((40, 40), 0.0, 1.0)
-    config = qd.CMAMEConfig(num_emitters=5, emitter_batch=37, sigma0=0.1, learning_rate=0.01,
-                            threshold_min=tmin, ranker="improvement_value", restart="basic")
+    config = qd.CMAMEConfig.cma_mae(tmin, num_emitters=5, emitter_batch=37, sigma0=0.1)
+    assert (config.learning_rate, config.ranker, config.restart) == (
+        0.01, "improvement_value", "basic")
     ours, theirs = [], []
     for seed in (0, 1):
         s, m = qd.cma_me_run_chunk(jax.random.key(seed), qd.cma_me_init(tess, jnp.full(D, 0.5),

@@ -52,8 +52,9 @@ def add_arguments(p) -> None:
                    help="cma-me: candidates per emitter per iteration (CMA-ES lambda)")
     p.add_argument("--sigma0", type=float, default=0.1,
                    help="cma-me: initial and restart step size (genotypes in [0, 1])")
-    p.add_argument("--learning-rate", type=float, default=0.01,
-                   help="cma-mae: the archive learning rate in (0, 1] (the paper's 0.01)")
+    p.add_argument("--learning-rate", type=float, default=None,
+                   help="cma-mae: the archive learning rate in (0, 1] (default: the paper's "
+                        "0.01)")
     p.add_argument("--threshold-min", type=float, default=None,
                    help="cma-mae: threshold of an empty cell (default: the task's lowest "
                         "fitness, minus its QD offset: -1 m for hexapod-duty, -pi for "
@@ -128,9 +129,10 @@ def run(args) -> int:
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
     from jaxmdrl.envs.hexapod import GENOTYPE_DIM
 
-    check(args.threshold_min is None or args.algorithm == "cma-mae",
-          "--threshold-min applies to --algorithm cma-mae only")
-    mae = {}
+    for flag, value in (("--threshold-min", args.threshold_min),
+                        ("--learning-rate", args.learning_rate)):
+        check(value is None or args.algorithm == "cma-mae",
+              f"{flag} applies to --algorithm cma-mae only")
     if args.algorithm in ("cma-me", "cma-mae"):
         check(args.emitter_batch >= 2, f"--emitter-batch must be >= 2, got {args.emitter_batch}")
         check(args.sigma0 > 0, f"--sigma0 must be > 0, got {args.sigma0}")
@@ -138,16 +140,17 @@ def run(args) -> int:
                                     "keeps the strict-improvement archive)")
         check(batch >= args.emitter_batch,
               f"--batch {batch} is below --emitter-batch {args.emitter_batch}")
+        emitters = dict(num_emitters=batch // args.emitter_batch,
+                        emitter_batch=args.emitter_batch, sigma0=args.sigma0,
+                        qd_offset=spec["qd_offset"])
         if args.algorithm == "cma-mae":
-            check(0.0 < args.learning_rate <= 1.0,
-                  f"--learning-rate must be in (0, 1], got {args.learning_rate}")
+            rate = 0.01 if args.learning_rate is None else args.learning_rate
+            check(0.0 < rate <= 1.0, f"--learning-rate must be in (0, 1], got {rate}")
             tmin = -spec["qd_offset"] if args.threshold_min is None else args.threshold_min
             check(math.isfinite(tmin), f"--threshold-min must be finite, got {tmin}")
-            mae = dict(learning_rate=args.learning_rate, threshold_min=tmin,
-                       ranker="improvement_value", restart="basic")
-        config = qd.CMAMEConfig(num_emitters=batch // args.emitter_batch,
-                                emitter_batch=args.emitter_batch, sigma0=args.sigma0,
-                                qd_offset=spec["qd_offset"], **mae)
+            config = qd.CMAMEConfig.cma_mae(tmin, rate, **emitters)
+        else:
+            config = qd.CMAMEConfig(**emitters)
         batch = config.batch_size  # a whole number of emitters
         init_state = qd.cma_me_init(tess, np.full(GENOTYPE_DIM, 0.5, np.float32), config)
     else:
@@ -158,6 +161,7 @@ def run(args) -> int:
                                     num_values=args.values)
         init_state = qd.map_elites_init(tess, GENOTYPE_DIM)
     iterations = max(1, math.ceil(args.evals / batch))
+    annealing = getattr(config, "annealing", False)
 
     meta = {"task": args.task, "episode_s": spec["episode_s"], "seed": args.seed,
             "backend": backend, "env_task": spec["env_task"], "physics": args.physics,
@@ -190,8 +194,8 @@ def run(args) -> int:
             "config": {"task": args.task, "evals": args.evals, "batch": batch, "chunk": chunk,
                        "backend": backend, "algorithm": args.algorithm,
                        "emitter_batch": args.emitter_batch, "sigma0": args.sigma0,
-                       "learning_rate": config.learning_rate if mae else None,
-                       "threshold_min": config.threshold_min if mae else None,
+                       "learning_rate": config.learning_rate if annealing else None,
+                       "threshold_min": config.threshold_min if annealing else None,
                        "variation": args.variation,
                        "iso_sigma": args.iso_sigma, "line_sigma": args.line_sigma,
                        "sigma": args.sigma, "mutation_rate": args.mutation_rate,

@@ -10,10 +10,9 @@ its candidates' effect on the archive, not their fitness:
   candidates that found an empty cell come first, ordered by fitness; then those that
   beat their cell's elite, by the gain ``f - f_elite``; then the rest, by the same
   (negative) gain; invalid candidates last.
-- ``ranker="optimizing"`` (the paper's optimizing emitter): by fitness alone.
-
 - ``ranker="improvement_value"`` (pyribs' ``"imp"``, CMA-MAE's): by ``f - t`` alone,
   where ``t`` is the cell's threshold (below).
+- ``ranker="optimizing"`` (the paper's optimizing emitter): by fitness alone.
 
 CMA-MAE (Fontaine & Nikolaidis, "Covariance Matrix Adaptation MAP-Annealing", GECCO 2023)
 is the same loop with ``learning_rate < 1`` and a finite ``threshold_min``: the emitters
@@ -24,7 +23,8 @@ threshold of a cell that ``n`` candidates of the batch entered moves towards the
 So a cell stops attracting an emitter gradually, not at its first elite. The archive the
 run returns (``state.archive``) keeps the best candidate per cell, as in CMA-ME; restarts
 draw from the threshold archive, as pyribs' emitters draw from the archive they rank
-against. ``learning_rate = 1`` with ``threshold_min = -inf`` is CMA-ME itself.
+against. ``learning_rate = 1`` with ``threshold_min = -inf`` is CMA-ME itself;
+``CMAMEConfig.cma_mae(threshold_min)`` is the paper's CMA-MAE.
 
 The CMA-ES update sees only these ranks (rank-based weights, the top half recombined).
 An emitter restarts from a uniformly chosen elite with step size ``sigma0`` when none of
@@ -72,8 +72,7 @@ class CMAMEConfig:
     ``"no_improvement"`` (the paper's) or ``"basic"`` (only CMA-ES' stopping criteria;
     pyribs' names). qd_offset: as :class:`MapElitesConfig`. learning_rate, threshold_min:
     CMA-MAE's archive learning rate ``a`` in [0, 1] and the threshold of an empty cell
-    (the defaults, 1 and -inf, are CMA-ME; the paper's CMA-MAE: 0.01 and the lowest fitness
-    of the domain, with ``ranker="improvement_value", restart="basic"``).
+    (the defaults, 1 and -inf, are CMA-ME; :meth:`cma_mae` gives the paper's CMA-MAE).
     """
 
     num_emitters: int = static_field(default=5)
@@ -86,6 +85,15 @@ class CMAMEConfig:
     qd_offset: float = static_field(default=0.0)
     learning_rate: float = static_field(default=1.0)
     threshold_min: float = static_field(default=-float("inf"))
+
+    @classmethod
+    def cma_mae(cls, threshold_min: float, learning_rate: float = 0.01,
+                **kwargs) -> "CMAMEConfig":
+        """The paper's CMA-MAE: ``threshold_min`` (the lowest fitness of the domain),
+        ``learning_rate`` 0.01, the single-stage improvement ranking and the basic restart
+        rule; ``kwargs``: the other fields."""
+        return cls(learning_rate=learning_rate, threshold_min=threshold_min,
+                   ranker="improvement_value", restart="basic", **kwargs)
 
     @property
     def batch_size(self) -> int:
@@ -239,14 +247,13 @@ def cma_me_tell(key: jax.Array, state: CMAMEState, genotypes: jax.Array, fitness
     ok = eligible(fitness, descriptors, valid)
     cell = archive.tessellation.index(descriptors)
     inside = jnp.clip(cell, 0, archive.num_cells - 1)
-    ranked = archive if state.thresholds is None else state.thresholds.cells
-    occupied = archive.filled if state.thresholds is None else state.thresholds.occupied
-    status, value = _statuses(fitness, ranked.fitness[inside], occupied[inside], ok, config)
+    # CMA-ME ranks against the elites, CMA-MAE against its threshold archive
+    ranked, occupied = ((archive.fitness, archive.filled) if state.thresholds is None else
+                        (state.thresholds.cells.fitness, state.thresholds.occupied))
+    status, value = _statuses(fitness, ranked[inside], occupied[inside], ok, config)
     new_archive, inserted = archive_insert(archive, genotypes, fitness, descriptors, ok)
-    thresholds = None
-    if state.thresholds is not None:
-        thresholds = _anneal(state.thresholds, genotypes, fitness, descriptors, cell,
-                             status > 0, config)
+    thresholds = None if state.thresholds is None else _anneal(
+        state.thresholds, genotypes, fitness, descriptors, cell, status > 0, config)
     improves = (status > 0).reshape(E, L)  # a new cell or above its cell's threshold
     ranks = _ranks(status.reshape(E, L), value.reshape(E, L), fitness.reshape(E, L), config)
     es = _es_config(config, genotypes.shape[-1])
