@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from jaxmdrl.commands.ite import shipped_map_path
 from jaxmdrl.envs import backends
 from jaxmdrl.envs import hexapod as H
 from jaxmdrl.utils import UsageError
@@ -140,6 +141,8 @@ def test_backends_agree(damaged_batch):
     assert np.sum(dduty <= 0.02) >= 7 and np.all(dduty <= 0.1), dduty
     dyaw = np.abs(np.angle(np.exp(1j * (np.asarray(a.yaw, np.float64) - np.asarray(b.yaw)))))
     assert np.sum(dyaw <= 0.02) >= 7
+    dclear = np.abs(np.asarray(a.clearance, np.float64) - np.asarray(b.clearance))
+    assert np.sum(dclear <= 0.005) >= 7 and np.all(dclear <= 0.02), dclear
 
 
 def test_damages_change_the_gait_as_named(damaged_batch):
@@ -167,6 +170,39 @@ def test_locked_joint_is_held_at_zero():
         q[name] = np.abs(np.array(qs))
     assert q["intact"].max() > 0.5
     assert q["locked"].max() < 0.05   # soft limit constraint (solref 0.03 s): ~2 deg of give
+
+
+def test_torso_clearance_matches_the_box_corners_in_mujoco_c():
+    """``clearance`` = the lowest height over the episode of the torso box's 8 corners, here
+    from MuJoCo C's geom frame (geom_xpos + geom_xmat @ corner) after every step, on the robot
+    without leg 0: a standing robot (clearance = settled height - 2 cm), two random gaits and
+    one gait of the shipped map (cell 3570) that drops its torso onto the floor."""
+    spec = H.rollout_spec(H.HexapodConfig())
+    g = np.array(H.random_genotypes(jax.random.key(5), 4))
+    g[0] = 0.0
+    g[0, 2::3] = 0.5                     # zero amplitude: standing still
+    g[1] = np.load(shipped_map_path())["genotypes"][3570]
+    ctrl = np.asarray(H.controls(jnp.asarray(g), spec.nstep))
+    dmg = H.remove_leg(0)
+    o = H.evaluate_outcome(g, dmg, backend="native")
+    m = backends.edited_model(spec, dmg)
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso")
+    half = m.geom_size[torso]
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    ref = []
+    for b in range(len(g)):
+        d = mujoco.MjData(m)
+        d.qpos[:] = spec.initial_state()[0]
+        low = np.inf
+        for t in range(spec.nstep):
+            d.ctrl[:] = ctrl[b, t]
+            mujoco.mj_step(m, d)
+            z = d.geom_xpos[torso][2] + corners @ d.geom_xmat[torso].reshape(3, 3)[2]
+            low = min(low, z.min())
+        ref.append(low)
+    np.testing.assert_allclose(np.asarray(o.clearance, np.float64), ref, atol=1e-5)
+    assert 0.09 < ref[0] < 0.13                       # standing: torso well above the floor
+    assert ref[1] < 0.0 and bool(o.valid[1])          # torso on (into) the floor, upright
 
 
 def test_damage_edits_are_exact_and_vmap():

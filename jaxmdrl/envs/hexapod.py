@@ -64,6 +64,7 @@ PERIOD_S = 1.0           # control period [s]
 FOOT_RADIUS = 0.025      # [m]
 TIBIA_LENGTH = 0.14      # knee to sole [m]
 STAND_HEIGHT = 0.1425    # initial torso height [m]: soles 2.5 mm above the floor
+TORSO_HALF = (0.12, 0.10, 0.02)  # half-sizes of the torso box [m]
 LEG_NAMES = ("back-left", "middle-left", "front-left", "front-right", "middle-right",
              "back-right")
 TASKS = ("duty", "xy")
@@ -360,6 +361,7 @@ class HexapodOutcome:
     arc: jax.Array       # [B] rad (<= 0)
     duty: jax.Array      # [B, 6] in [0, 1]
     valid: jax.Array     # [B] bool
+    clearance: jax.Array  # [B] m: lowest height of the torso box over the episode
 
 
 def _features(config: HexapodConfig):
@@ -367,7 +369,12 @@ def _features(config: HexapodConfig):
         feet_z = sensordata.reshape(N_LEGS, 3)[:, 2]
         w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
         up_z = 1.0 - 2.0 * (x * x + y * y)        # world-z component of the torso's z axis
+        # lowest corner of the torso box: centre height minus the box's half-extent along
+        # world z (row 3 of the rotation matrix against the half-sizes)
+        reach = (jnp.abs(2.0 * (x * z - w * y)) * TORSO_HALF[0]
+                 + jnp.abs(2.0 * (y * z + w * x)) * TORSO_HALF[1] + jnp.abs(up_z) * TORSO_HALF[2])
         return {
+            "clearance": qpos[2] - reach,
             "contact": (feet_z - FOOT_RADIUS < config.contact_height).astype(jnp.float32),
             "up_min": up_z,
             "pose": jnp.stack([qpos[0], qpos[1], jnp.arctan2(2 * (w * z + x * y),
@@ -375,7 +382,8 @@ def _features(config: HexapodConfig):
             "nonfinite": jnp.sum(qpos) + jnp.sum(qvel),
         }
 
-    reductions = {"contact": "mean", "up_min": "min", "pose": "last", "nonfinite": "any_nonfinite"}
+    reductions = {"clearance": "min", "contact": "mean", "up_min": "min", "pose": "last",
+                  "nonfinite": "any_nonfinite"}
     return feature_fn, reductions
 
 
@@ -405,7 +413,7 @@ def _outcome(config: HexapodConfig, s: dict, damage: Damage) -> HexapodOutcome:
     return HexapodOutcome(forward=x, xy=jnp.stack([x, y], axis=-1), yaw=yaw,
                           arc=arc.astype(x.dtype),
                           duty=s["contact"] * (1.0 - damage.leg_removed).astype(s["contact"].dtype),
-                          valid=valid)
+                          valid=valid, clearance=s["clearance"])
 
 
 @jax.jit
