@@ -242,7 +242,7 @@ def _features(x, y, yaw, up_min=1.0, nonfinite=False):
     B = len(x)
     return {"pose": jnp.stack([jnp.asarray(x), jnp.asarray(y), jnp.asarray(yaw)], -1),
             "contact": jnp.full((B, 6), 0.5), "up_min": jnp.full((B,), up_min),
-            "nonfinite": jnp.full((B,), nonfinite)}
+            "nonfinite": jnp.full((B,), nonfinite), "clearance": jnp.full((B,), 0.1)}
 
 
 @pytest.mark.x64
