@@ -230,6 +230,13 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys):
         if table[best_intact] < 0.5 * intact[best_intact]:
             assert found >= 1.5 * table[best_intact], s
         assert s["ratio_to_oracle_median"] >= 0.6, s
+        # the prior diagnostics, against a direct NumPy reading of the two tables
+        band = filled & (table >= 0.9 * np.max(table))
+        assert s["oracle_band_size"] == band.sum() >= 1
+        ranks = np.argsort(np.argsort(-np.where(filled, intact, -np.inf)))
+        assert s["oracle_band_first_prior_rank"] == ranks[band].min()
+        assert s["prior_damaged_corr"] == pytest.approx(
+            np.corrcoef(intact[filled], table[filled])[0, 1], abs=1e-9)
     assert sum(s["ratio_to_oracle_median"] >= 0.9 for s in res["summaries"]) >= 3
     # the demo: online native trials, every trial printed, a plot saved
     plot = tmp_path / "demo.png"

@@ -41,7 +41,7 @@ def acceptance_misses(s: dict) -> list[str]:
 
 def _fmt(x, spec: str) -> str:
     """``x`` formatted by ``spec``, or a dash of the same width when it is None (no valid trial)."""
-    return format(x, spec) if x is not None else format("-", spec.rstrip("f").split(".")[0])
+    return format(x, spec) if x is not None else format("-", spec.split(".")[0].rstrip("df"))
 
 
 def add_arguments(p) -> None:
@@ -114,8 +114,8 @@ def run(args) -> int:
                                            args.seeds, config, backend, tables)
     t2 = time.perf_counter()
     print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
-          f"{'baseline':>8} {'random15':>8} {'pctile':>6}  issue 4 (>= 0.9 oracle, <= 15 "
-          "trials, beats baseline)")
+          f"{'baseline':>8} {'random15':>8} {'pctile':>6} {'band':>5} {'rank':>5}  issue 4 "
+          "(>= 0.9 oracle, <= 15 trials, beats baseline)")
     ok_all = True
     for s in summaries:
         misses = acceptance_misses(s)
@@ -123,11 +123,14 @@ def run(args) -> int:
         print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {_fmt(s['speed_found_median'], '>9.4f')} "
               f"{s['oracle_speed']:>7.4f} {_fmt(s['ratio_to_oracle_median'], '>6.3f')} "
               f"{s['baseline_speed']:>8.4f} {s['random_search_15_speed_median']:>8.4f} "
-              f"{_fmt(s['percentile_in_map_median'], '>6.3f')}  "
+              f"{_fmt(s['percentile_in_map_median'], '>6.3f')} {s['oracle_band_size']:>5d} "
+              f"{_fmt(s['oracle_band_first_prior_rank'], '>5d')}  "
               f"{'NOT MET (' + '; '.join(misses) + ')' if misses else 'ok'}")
     print(f"speeds in m/s; oracle = best gait of the map on the damaged robot; baseline = the "
           f"intact robot's best gait on it; random15 = best of 15 random map gaits (median); "
-          f"pctile = share of the map's gaits slower than IT&E's on the damaged robot\n"
+          f"pctile = share of the map's gaits slower than IT&E's on the damaged robot; "
+          f"band = gaits within 90 % of the oracle; rank = the first one's rank in the map's "
+          f"prior (0 = the intact robot's best; past ~10, IT&E rarely reaches the band)\n"
           f"oracle {t1 - t0:.1f} s, adaptation of {len(replicates)} replicates {t2 - t1:.1f} s")
     if args.json:
         out = {"command": NAME, "device": device_description(), "seed": args.seed,
