@@ -27,6 +27,9 @@ the foot positions after every step:
   2018, hexa_position); 0 is best.
 - ``valid``: the simulation stayed finite and the torso never flipped (its z axis kept a
   positive vertical component, i.e. tilt < ``max_tilt``). Callers never insert invalid ones.
+- ``clearance``: the lowest height [m] of the torso box's corners over the episode; the
+  original simulator scores 0 for an episode whose torso touches the floor (clearance <= 0),
+  a rule that never fires on the intact robot's gaits here.
 
 Damages (:class:`Damage`) are array-valued model edits, so a batch of damages is a batch of
 arrays and vmaps: leg removed (its link masses and inertias scaled by 1e-4, its servos
