@@ -67,7 +67,6 @@ PERIOD_S = 1.0           # control period [s]
 FOOT_RADIUS = 0.025      # [m]
 TIBIA_LENGTH = 0.14      # knee to sole [m]
 STAND_HEIGHT = 0.1425    # initial torso height [m]: soles 2.5 mm above the floor
-TORSO_HALF = (0.12, 0.10, 0.02)  # half-sizes of the torso box [m]
 LEG_NAMES = ("back-left", "middle-left", "front-left", "front-right", "middle-right",
              "back-right")
 TASKS = ("duty", "xy")
@@ -304,6 +303,7 @@ def _ids() -> dict:
         "foot_site": np.array([name(S, f"foot{i}") for i in range(N_LEGS)]),
         "foot_pair": np.array([name(P, f"foot{i}") for i in range(N_LEGS)]),
         "torso_body": name(B, "torso"),
+        "torso_geom": name(G, "torso"),
         "hinges": np.array([m.actuator_trnid[a, 0] for a in range(m.nu)]),
     }
 
@@ -368,14 +368,16 @@ class HexapodOutcome:
 
 
 def _features(config: HexapodConfig):
+    half = [float(v) for v in config_model(config).geom_size[_ids()["torso_geom"]]]  # box [m]
+
     def feature_fn(qpos, qvel, sensordata):
         feet_z = sensordata.reshape(N_LEGS, 3)[:, 2]
         w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
         up_z = 1.0 - 2.0 * (x * x + y * y)        # world-z component of the torso's z axis
         # lowest corner of the torso box: centre height minus the box's half-extent along
         # world z (row 3 of the rotation matrix against the half-sizes)
-        reach = (jnp.abs(2.0 * (x * z - w * y)) * TORSO_HALF[0]
-                 + jnp.abs(2.0 * (y * z + w * x)) * TORSO_HALF[1] + jnp.abs(up_z) * TORSO_HALF[2])
+        reach = (jnp.abs(2.0 * (x * z - w * y)) * half[0] + jnp.abs(2.0 * (y * z + w * x)) * half[1]
+                 + jnp.abs(up_z) * half[2])
         return {
             "clearance": qpos[2] - reach,
             "contact": (feet_z - FOOT_RADIUS < config.contact_height).astype(jnp.float32),
