@@ -153,6 +153,19 @@ def test_damages_change_the_gait_as_named(damaged_batch):
     assert duty[2, 2] < 0.1
 
 
+def _mujoco_c_steps(spec, m, ctrl, observe):
+    """Step MuJoCo C on model ``m`` from the spec's initial state with controls ``[T, nu]``;
+    ``observe(data)`` after every step, its values as an array ``[T, ...]``."""
+    d = mujoco.MjData(m)
+    d.qpos[:] = spec.initial_state()[0]
+    out = []
+    for c in ctrl:
+        d.ctrl[:] = c
+        mujoco.mj_step(m, d)
+        out.append(observe(d))
+    return np.array(out)
+
+
 def test_locked_joint_is_held_at_zero():
     spec = H.rollout_spec(H.HexapodConfig(episode_s=2.0))
     g = H.tripod_genotype()[None]
@@ -160,14 +173,7 @@ def test_locked_joint_is_held_at_zero():
     q = {}
     for name, dmg in (("intact", H.intact()), ("locked", H.lock_joint(4))):
         m = backends.edited_model(spec, dmg)
-        d = mujoco.MjData(m)
-        d.qpos[:] = spec.initial_state()[0]
-        qs = []
-        for t in range(spec.nstep):
-            d.ctrl[:] = ctrl[t]
-            mujoco.mj_step(m, d)
-            qs.append(d.qpos[7 + 4])   # joint 4 = knee of leg 1
-        q[name] = np.abs(np.array(qs))
+        q[name] = np.abs(_mujoco_c_steps(spec, m, ctrl, lambda d: d.qpos[7 + 4]))  # knee, leg 1
     assert q["intact"].max() > 0.5
     assert q["locked"].max() < 0.05   # soft limit constraint (solref 0.03 s): ~2 deg of give
 
@@ -189,17 +195,10 @@ def test_torso_clearance_matches_the_box_corners_in_mujoco_c():
     torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso")
     half = m.geom_size[torso]
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
-    ref = []
-    for b in range(len(g)):
-        d = mujoco.MjData(m)
-        d.qpos[:] = spec.initial_state()[0]
-        low = np.inf
-        for t in range(spec.nstep):
-            d.ctrl[:] = ctrl[b, t]
-            mujoco.mj_step(m, d)
-            z = d.geom_xpos[torso][2] + corners @ d.geom_xmat[torso].reshape(3, 3)[2]
-            low = min(low, z.min())
-        ref.append(low)
+    def lowest_corner(d):
+        return np.min(d.geom_xpos[torso][2] + corners @ d.geom_xmat[torso].reshape(3, 3)[2])
+
+    ref = [_mujoco_c_steps(spec, m, c, lowest_corner).min() for c in ctrl]
     np.testing.assert_allclose(np.asarray(o.clearance, np.float64), ref, atol=1e-5)
     assert 0.09 < ref[0] < 0.13                       # standing: torso well above the floor
     assert ref[1] < 0.0 and bool(o.valid[1])          # torso on (into) the floor, upright

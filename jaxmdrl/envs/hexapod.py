@@ -29,7 +29,7 @@ the foot positions after every step:
   positive vertical component, i.e. tilt < ``max_tilt``). Callers never insert invalid ones.
 - ``clearance``: the lowest height [m] of the torso box's corners over the episode; the
   original simulator scores 0 for an episode whose torso touches the floor (clearance <= 0),
-  a rule that never fires on the intact robot's gaits here.
+  a rule that never fires on the shipped map's intact gaits (all keep >= 4.1 cm).
 
 Damages (:class:`Damage`) are array-valued model edits, so a batch of damages is a batch of
 arrays and vmaps: leg removed (its link masses and inertias scaled by 1e-4, its servos
