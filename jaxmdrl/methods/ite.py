@@ -259,10 +259,9 @@ def prior_diagnostics(prior: np.ndarray, table: np.ndarray, band: float = 0.9) -
     """How well a map's intact fitness ``prior [C]`` points at the damaged robot's good
     gaits ``table [C]`` (empty cells -inf in both): the number of gaits within ``band`` of
     the oracle, the prior rank (0 = the map's best intact gait) of the first of them, and
-    the Pearson correlation of prior and damaged distance over the filled cells. Measured
-    on eight hexapod maps (48 damage cases), IT&E reached 90 % of the oracle in 14 of the
-    22 cases whose first band gait ranked in the top 10, in 2 of the 26 others and in none
-    of the 20 where it ranked below 20."""
+    the Pearson correlation of prior and damaged distance over the filled cells. Over the
+    recorded hexapod maps, IT&E reaches 90 % of the oracle mostly where that rank is below
+    10 (``python bench/ite_tally.py`` counts it; docs/ite_findings.md)."""
     filled = np.isfinite(prior) & np.isfinite(table)
     oracle = np.max(np.where(filled, table, -np.inf))
     in_band = filled & (table >= band * oracle)
