@@ -7,7 +7,7 @@ prior puts the damaged robot's good gaits: the prior rank of the first gait with
 the oracle (``oracle_band_first_prior_rank`` in the JSON summaries, from
 :func:`jaxmdrl.methods.ite.prior_diagnostics`; 0 = the intact robot's best gait).
 
-    python bench/ite_tally.py [FILES...] [--json tally.json]
+    python bench/ite_tally.py [FILES...] [--json tally.json] [--plot rank.png]
 
 Without FILES it takes every ``bench/results/*/ite_*.json`` made with the issue's M-BOA
 settings (stop ratio 0.9, at most 20 trials, trials may repeat) that records the band.
@@ -21,6 +21,8 @@ import glob
 import json
 import os
 import sys
+
+import numpy as np
 
 RANK_CLASSES = (("top 10", 0, 10), ("10-19", 10, 20), (">= 20", 20, None))
 THRESHOLD = 0.9
@@ -75,10 +77,37 @@ def tally(maps: list[dict]) -> dict:
     return out
 
 
+def plot(maps: list[dict], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for m in maps for r in m["rows"]]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.scatter([r["rank"] + 1 for r in rows], [r["ratio"] for r in rows], s=18, alpha=0.7,
+               c=["tab:green" if r["ratio"] >= THRESHOLD else "tab:red" for r in rows])
+    ax.set_xscale("log")
+    ax.axhline(THRESHOLD, color="k", lw=0.8, ls="--")
+    for name, c in tally(maps).items():  # the tally, written inside each rank class
+        lo, hi = next((lo, hi) for n, lo, hi in RANK_CLASSES if n == name)
+        if lo:
+            ax.axvline(lo + 0.5, color="grey", lw=0.8, ls=":")
+        x = np.sqrt((lo + 1) * ((hi or 1000) + 1))
+        ax.text(x, 0.4, f"{c['at_90']} of {c['cases']} at 90 %", ha="center", fontsize=8)
+    ax.set_ylim(0.35, 1.03)
+    ax.set_xlabel("prior rank of the first gait within 90 % of the oracle, + 1")
+    ax.set_ylabel("IT&E's gait / oracle")
+    ax.set_title(f"{len(maps)} maps x 6 single-leg removals (median of 10 seeds each)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    print(f"saved {path}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="*")
     ap.add_argument("--json")
+    ap.add_argument("--plot", help="save the outcome against the rank, one point per case")
     a = ap.parse_args(argv)
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     paths = a.files or sorted(glob.glob(os.path.join(root, "*", "ite_*.json")))
@@ -100,6 +129,8 @@ def main(argv=None) -> int:
           "of the first gait within 90 %:")
     for name, c in t.items():
         print(f"  {name:7s} {c['at_90']:3d} of {c['cases']:3d}")
+    if a.plot:
+        plot(maps, a.plot)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"bench": "ite_tally", "maps": maps, "tally": t}, f, indent=1)
