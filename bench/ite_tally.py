@@ -24,6 +24,8 @@ import sys
 
 import numpy as np
 
+from jaxmdrl.commands.ite import acceptance_misses
+
 RANK_CLASSES = (("top 10", 0, 10), ("10-19", 10, 20), (">= 20", 20, None))
 THRESHOLD = 0.9
 
@@ -53,7 +55,8 @@ def load(paths: list[str], explicit: bool) -> list[dict]:
              "trials": float(r["trials_median"]), "beats_baseline": bool(r["beats_baseline"]),
              "band_size": int(r["oracle_band_size"]),
              "rank": int(r["oracle_band_first_prior_rank"]),
-             "cells": int(r["map_filled_cells"])} for r in rows]})
+             "cells": int(r["map_filled_cells"]),
+             "met": not acceptance_misses(r)} for r in rows]})
     return maps
 
 
@@ -64,12 +67,8 @@ def _short(path: str) -> str:
     return f"{os.path.basename(os.path.dirname(path))}/{name}"
 
 
-def met(row: dict) -> bool:
-    """The issue's whole criterion for one damage (median over seeds)."""
-    return row["ratio"] >= THRESHOLD and row["trials"] <= 15 and row["beats_baseline"]
-
-
 def tally(maps: list[dict]) -> dict:
+    """Per rank class: how many damage cases, and in how many IT&E reached 90 %."""
     out = {}
     for name, lo, hi in RANK_CLASSES:
         rows = [r for m in maps for r in m["rows"] if r["rank"] >= lo and (hi is None or r["rank"] < hi)]
@@ -88,8 +87,9 @@ def plot(maps: list[dict], path: str) -> None:
                c=["tab:green" if r["ratio"] >= THRESHOLD else "tab:red" for r in rows])
     ax.set_xscale("log")
     ax.axhline(THRESHOLD, color="k", lw=0.8, ls="--")
-    for name, c in tally(maps).items():  # the tally, written inside each rank class
-        lo, hi = next((lo, hi) for n, lo, hi in RANK_CLASSES if n == name)
+    counts = tally(maps)
+    for name, lo, hi in RANK_CLASSES:  # the tally, written inside each rank class
+        c = counts[name]
         if lo:
             ax.axvline(lo + 0.5, color="grey", lw=0.8, ls=":")
         x = np.sqrt((lo + 1) * ((hi or 1000) + 1))
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
         rs = m["rows"]
         print(f"{_short(m['file']):44s} {rs[0]['cells']:6d}  "
               + " ".join(f"{r['ratio']:.2f}" for r in rs)
-              + f"   {sum(r['ratio'] >= THRESHOLD for r in rs)}/{len(rs)}  {sum(map(met, rs))}/{len(rs)}  "
+              + f"   {sum(r['ratio'] >= THRESHOLD for r in rs)}/{len(rs)}  {sum(r['met'] for r in rs)}/{len(rs)}  "
               + " / ".join(str(r["rank"]) for r in rs))
     t = tally(maps)
     n = sum(len(m["rows"]) for m in maps)
