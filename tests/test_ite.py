@@ -305,6 +305,7 @@ def test_command_says_which_acceptance_condition_a_damage_misses():
             "baseline_speed": 0.05, "oracle_speed": 0.13}
     assert acceptance_misses(base) == []
     assert acceptance_misses({**base, "ratio_to_oracle_median": 0.788}) == ["ratio 0.79"]
+    assert acceptance_misses({**base, "ratio_to_oracle_median": 0.8991}) == ["ratio 0.899"]
     assert acceptance_misses({**base, "trials_median": 17.5}) == ["17.5 trials"]
     # the intact robot's best gait is also the damaged robot's best: "faster" is impossible
     assert acceptance_misses({**base, "beats_baseline": False, "baseline_speed": 0.13}) == \

@@ -30,7 +30,9 @@ def acceptance_misses(s: dict) -> list[str]:
     ratio = s["ratio_to_oracle_median"]
     misses = []
     if ratio is None or ratio < 0.9:
-        misses.append(f"ratio {ratio:.2f}" if ratio is not None else "no valid trial")
+        # a third decimal where two would round a miss up to the threshold (0.899, not 0.90)
+        digits = 2 if round(ratio or 0.0, 2) < 0.9 else 3
+        misses.append(f"ratio {ratio:.{digits}f}" if ratio is not None else "no valid trial")
     if s["trials_median"] > 15:
         misses.append(f"{s['trials_median']:g} trials")
     if not s["beats_baseline"]:
