@@ -29,10 +29,10 @@ def acceptance_misses(s: dict) -> list[str]:
     intact robot's best gait) a damage's summary misses; empty = accepted."""
     ratio = s["ratio_to_oracle_median"]
     misses = []
-    if ratio is None or ratio < 0.9:
-        # a third decimal where two would round a miss up to the threshold (0.899, not 0.90)
-        digits = 2 if round(ratio or 0.0, 2) < 0.9 else 3
-        misses.append(f"ratio {ratio:.{digits}f}" if ratio is not None else "no valid trial")
+    if ratio is None:
+        misses.append("no valid trial")
+    elif ratio < 0.9:  # a third decimal where two would round the miss up (0.899, not 0.90)
+        misses.append(f"ratio {ratio:.{2 if round(ratio, 2) < 0.9 else 3}f}")
     if s["trials_median"] > 15:
         misses.append(f"{s['trials_median']:g} trials")
     if not s["beats_baseline"]:
