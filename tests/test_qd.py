@@ -605,49 +605,62 @@ def test_cma_mae_arm_matches_pyribs():
 
 def test_cma_me_arm_100d_matches_ribs_and_beats_map_elites():
     """The 100-D arm of Fontaine et al. 2020 (here a 40 x 40 grid, 5 emitters x 37, 37,000
-    evaluations): coverage and QD score at least pyribs' CMA-ME's on the same budget
-    (measured: 0.749 / -14.4 against 0.750 / -18.6) and far ahead of MAP-Elites with
-    iso+line-DD (0.65 / -71)."""
+    evaluations): mean coverage and QD score over 4 seeds at least pyribs' CMA-ME's over 4
+    seeds on the same budget, and far ahead of MAP-Elites with iso+line-DD (0.65 / -71).
+
+    Measured 2026-12-20 (ribs 0.12.2, 2-core CPU): ours 0.739-0.755 / -12.9 to -16.6 per
+    seed, pyribs 0.739-0.758 / -15.9 to -19.3. One seed against one seed, as this test
+    first did, sat on a knife edge: pyribs' seed 0 (0.758) against our key 41 (0.735 to
+    0.739, depending on how XLA compiled it) failed a 0.02 margin, while the means
+    differ by less than 0.01."""
     from ribs.archives import GridArchive
     from ribs.emitters import EvolutionStrategyEmitter
     from ribs.schedulers import Scheduler
 
-    D, iters = 100, 200
+    D, iters, seeds = 100, 200, 4
     tess = qd.grid_tessellation((40, 40), 0.0, 1.0)
     config = qd.CMAMEConfig(num_emitters=5, emitter_batch=37, sigma0=0.1)
-    state = qd.cma_me_init(tess, jnp.full(D, 0.5), config)
-    s, m = qd.cma_me_run_chunk(jax.random.key(41), state, config, qd.arm, iters)
-    assert int(s.evals) == iters * 185 and int(s.iteration) == iters
-    cov, score = float(m["coverage"][-1]), float(m["qd_score"][-1])
-    assert np.all(np.diff(m["coverage"]) >= 0) and np.all(np.diff(m["max_fitness"]) >= 0)
-    filled = np.asarray(s.archive.filled)
-    f, d, _ = qd.arm(s.archive.genotypes)
-    np.testing.assert_allclose(np.asarray(f)[filled], np.asarray(s.archive.fitness)[filled],
-                               rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(tess.index(d))[filled], np.flatnonzero(filled))
-    g = np.asarray(s.archive.genotypes)[filled]
-    assert g.min() >= 0.0 and g.max() <= 1.0
-    # MAP-Elites, same batch and budget
+    cov, score = [], []
+    for seed in range(seeds):
+        state = qd.cma_me_init(tess, jnp.full(D, 0.5), config)
+        s, m = qd.cma_me_run_chunk(jax.random.key(41 + seed), state, config, qd.arm, iters)
+        assert int(s.evals) == iters * 185 and int(s.iteration) == iters
+        cov.append(float(m["coverage"][-1]))
+        score.append(float(m["qd_score"][-1]))
+        assert np.all(np.diff(m["coverage"]) >= 0) and np.all(np.diff(m["max_fitness"]) >= 0)
+        filled = np.asarray(s.archive.filled)
+        f, d, _ = qd.arm(s.archive.genotypes)
+        np.testing.assert_allclose(np.asarray(f)[filled], np.asarray(s.archive.fitness)[filled],
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(tess.index(d))[filled], np.flatnonzero(filled))
+        g = np.asarray(s.archive.genotypes)[filled]
+        assert g.min() >= 0.0 and g.max() <= 1.0
+    # MAP-Elites, same batch and budget (first key), against every CMA-ME seed
     me = qd.MapElitesConfig(batch_size=185)
     _, m_me = jax.jit(lambda k: qd.run_chunk(k, qd.map_elites_init(tess, D), me, qd.arm,
                                              iters))(jax.random.key(41))
-    assert cov >= float(m_me["coverage"][-1]) + 0.05
-    assert score >= float(m_me["qd_score"][-1]) + 30.0
+    assert min(cov) >= float(m_me["coverage"][-1]) + 0.05, (cov, m_me["coverage"][-1])
+    assert min(score) >= float(m_me["qd_score"][-1]) + 30.0, (score, m_me["qd_score"][-1])
     # pyribs' CMA-ME (improvement ranker, top-half recombination, no-improvement restarts)
-    archive = GridArchive(solution_dim=D, dims=(40, 40), ranges=[(0.0, 1.0)] * 2, seed=0)
-    emitters = [EvolutionStrategyEmitter(archive, x0=np.full(D, 0.5), sigma0=0.1,
-                                         ranker="2imp", selection_rule="mu",
-                                         restart_rule="no_improvement",
-                                         bounds=[(0.0, 1.0)] * D, batch_size=37, seed=i)
-                for i in range(5)]
-    scheduler = Scheduler(archive, emitters)
-    for _ in range(iters):
-        sols = scheduler.ask()
-        fr, dr, _ = qd.arm(jnp.asarray(sols))
-        scheduler.tell(np.asarray(fr), np.asarray(dr))
-    assert cov >= archive.stats.coverage - 0.02, (cov, archive.stats.coverage)
-    assert score >= archive.stats.qd_score - 0.25 * abs(archive.stats.qd_score), \
-        (score, archive.stats.qd_score)
+    ribs_cov, ribs_score = [], []
+    for seed in range(seeds):
+        archive = GridArchive(solution_dim=D, dims=(40, 40), ranges=[(0.0, 1.0)] * 2,
+                              seed=seed)
+        emitters = [EvolutionStrategyEmitter(archive, x0=np.full(D, 0.5), sigma0=0.1,
+                                             ranker="2imp", selection_rule="mu",
+                                             restart_rule="no_improvement",
+                                             bounds=[(0.0, 1.0)] * D, batch_size=37,
+                                             seed=seed * 5 + i)
+                    for i in range(5)]
+        scheduler = Scheduler(archive, emitters)
+        for _ in range(iters):
+            sols = scheduler.ask()
+            fr, dr, _ = qd.arm(jnp.asarray(sols))
+            scheduler.tell(np.asarray(fr), np.asarray(dr))
+        ribs_cov.append(float(archive.stats.coverage))
+        ribs_score.append(float(archive.stats.qd_score))
+    assert np.mean(cov) >= np.mean(ribs_cov) - 0.01, (cov, ribs_cov)
+    assert np.mean(score) >= np.mean(ribs_score), (score, ribs_score)
 
 
 def test_cma_me_restarts_and_bad_config():
