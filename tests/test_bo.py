@@ -118,7 +118,12 @@ def test_bo_step_compiles_once():
     for k in jax.random.split(jax.random.key(0), 6):
         s = step(k, s)
     assert int(s.num_trials) == 6 and len(traces) == 1
-    np.testing.assert_allclose(s.best_y, jnp.max(jax.vmap(bo.branin)(s.post.data.X[:6])))
+    # the best observation is the largest recorded one, exactly; the records are Branin at
+    # the recorded inputs (float32 evaluated inside and outside jit: equal to rounding, a
+    # 2e-6 relative difference under XLA's -O1, exact under its default -O2)
+    Y = np.asarray(s.post.data.Y[:6, 0])
+    assert float(s.best_y) == Y.max() and int(s.post.data.count) == 6
+    np.testing.assert_allclose(Y, jax.vmap(bo.branin)(s.post.data.X[:6]), rtol=1e-5)
 
 
 # --------------------------------------------------------------------------- convergence
