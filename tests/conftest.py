@@ -7,10 +7,14 @@
   test (or by an earlier run) be reused instead of shrinking what the tests check.
 - The suite runs on every core (pytest-xdist, ``-n auto`` in pyproject.toml, whole files
   per worker so module-level caches are shared by a file's tests; measured on the 2-core
-  CI machine: a cold run 1,283 s -> 909 s). Each worker gets a compilation cache of its
-  own. (The cache was long suspected for the one flaky test, tests/test_x64_subset.py;
-  the cause, found 2026-12-20, was jit's in-memory cache confusing pytree classes with
-  the same fields: see ``jaxmdrl.utils.dataclass``.)
+  CI machine: a cold run 1,283 s -> 909 s). The workers and the notebook kernels share one
+  compilation cache, with JAX's file lock (its LRU mode, which needs ``filelock``), so a
+  program one of them compiled is not compiled again by another: the pgella notebook runs
+  the very experiment of tests/test_pgella.py (measured: 95 s cold, 30 s from the cache).
+  Until 2026-12-21 each worker had a cache of its own: the cache was long suspected for the
+  one flaky test, tests/test_x64_subset.py, whose cause, found 2026-12-20, was jit's
+  in-memory cache confusing pytree classes with the same fields (see
+  ``jaxmdrl.utils.dataclass``).
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
 - One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook
@@ -33,13 +37,11 @@ threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this f
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
 if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x64_subset.py)
-    # one cache per pytest-xdist worker (see above). The test for "off" comes first: the
-    # x64 re-run, started from a worker, inherits PYTEST_XDIST_WORKER, and until 2026-12-19
-    # the worker's name was appended before it, making "off" a cache folder ./off/gw0.
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
     os.makedirs(_CACHE, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", _CACHE)
+    # a size bound turns on JAX's LRU cache, which locks the folder for every read and write
+    # (several processes share it: the workers and the notebook kernels)
+    jax.config.update("jax_compilation_cache_max_size", 16 << 30)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update("jax_debug_key_reuse", True)

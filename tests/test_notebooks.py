@@ -13,10 +13,14 @@ NOTEBOOKS = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "note
 
 
 def _kernel_env():
-    env = dict(os.environ, JAXMDRL_SMALL="1")
+    # the suite's key-reuse checker in the kernels too (tests/conftest.py); it is also part of
+    # what jit traces, so without it a kernel's programs miss the cache entries of the tests'
+    env = dict(os.environ, JAXMDRL_SMALL="1",
+               JAX_DEBUG_KEY_REUSE=str(bool(jax.config.jax_debug_key_reuse)).lower())
     cache = jax.config.jax_compilation_cache_dir
     if cache:  # read by jax in the kernel at import (JAX_<FLAG NAME> environment variables)
         env.update(JAX_COMPILATION_CACHE_DIR=cache,
+                   JAX_COMPILATION_CACHE_MAX_SIZE=str(jax.config.jax_compilation_cache_max_size),
                    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(
                        jax.config.jax_persistent_cache_min_compile_time_secs),
                    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=str(
