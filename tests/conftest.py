@@ -10,7 +10,8 @@
   CI machine: a cold run 1,283 s -> 909 s). The workers and the notebook kernels share one
   compilation cache, with JAX's file lock (its LRU mode, which needs ``filelock``), so a
   program one of them compiled is not compiled again by another: the pgella notebook runs
-  the very experiment of tests/test_pgella.py (measured: 95 s cold, 30 s from the cache).
+  the very experiment of tests/test_pgella.py (measured alone: the test 45 s cold, then
+  the notebook 30 s from the cache; before, it hit only when both ran on one worker).
   Until the afternoon of 2026-12-20 each worker had a cache of its own: the cache was long suspected for the
   one flaky test, tests/test_x64_subset.py, whose cause, found 2026-12-20, was jit's
   in-memory cache confusing pytree classes with the same fields (see
