@@ -12,9 +12,9 @@
   program one of them compiled is not compiled again by another: the pgella notebook runs
   the very experiment of tests/test_pgella.py (measured alone: the test 45 s cold, then
   the notebook 30 s from the cache; before, it hit only when both ran on one worker).
-  Until the afternoon of 2026-12-20 each worker had a cache of its own: the cache was long suspected for the
-  one flaky test, tests/test_x64_subset.py, whose cause, found 2026-12-20, was jit's
-  in-memory cache confusing pytree classes with the same fields (see
+  Until the afternoon of 2026-12-20 each worker had a cache of its own: the cache was long
+  suspected for the one flaky test, tests/test_x64_subset.py, whose cause, found that
+  morning, was jit's in-memory cache confusing pytree classes with the same fields (see
   ``jaxmdrl.utils.dataclass``).
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
