@@ -15,7 +15,7 @@ import pkgutil
 import sys
 
 from jaxmdrl import __version__
-from jaxmdrl.utils import UsageError
+from jaxmdrl.utils import UsageError, use_compilation_cache
 
 
 def _command_modules():
@@ -43,30 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _use_compilation_cache() -> None:
-    """Keep compiled programs between runs in ``$JAXMDRL_CACHE_DIR`` (default
-    ``~/.cache/jaxmdrl/jax``), so that a command run again skips its compile (MJX and the
-    methods' loops take 10-200 s to compile on a CPU). ``JAXMDRL_CACHE_DIR=off`` turns it
-    off; a cache directory set through JAX's own config or environment is left alone."""
-    import jax
-
-    where = os.environ.get("JAXMDRL_CACHE_DIR", os.path.expanduser("~/.cache/jaxmdrl/jax"))
-    if where == "off" or jax.config.jax_compilation_cache_dir:
-        return
-    try:
-        os.makedirs(where, exist_ok=True)
-    except OSError:
-        return   # read-only home: run without the cache
-    jax.config.update("jax_compilation_cache_dir", where)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from jaxmdrl.utils import quiet_import_mjx
 
     quiet_import_mjx()
-    _use_compilation_cache()
+    use_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

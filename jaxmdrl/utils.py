@@ -182,6 +182,25 @@ def load_npz(path: str, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]
     return out
 
 
+def use_compilation_cache() -> str | None:
+    """Keep compiled programs between runs in ``$JAXMDRL_CACHE_DIR`` (default
+    ``~/.cache/jaxmdrl/jax``), so that a program compiled once (MJX and the methods' loops
+    take 10-200 s to compile on a CPU) is read back by the next run, notebook or command.
+    ``JAXMDRL_CACHE_DIR=off`` turns it off; a cache folder already given to JAX (its config
+    or ``JAX_COMPILATION_CACHE_DIR``) is kept. Every ``jaxmdrl`` command calls this.
+    Returns the folder in use, or None."""
+    where = os.environ.get("JAXMDRL_CACHE_DIR", os.path.expanduser("~/.cache/jaxmdrl/jax"))
+    if where == "off" or jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    try:
+        os.makedirs(where, exist_ok=True)
+    except OSError:
+        return None   # read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return where
+
+
 def quiet_import_mjx():
     """Import ``mujoco.mjx`` without its stdout line about the optional ``warp`` backend.
 

@@ -103,6 +103,28 @@ def test_cli_refuses_bad_file_with_one_line(tmp_path, capsys):
     assert "--effects: unknown effect 'stiction'" in capsys.readouterr().err
 
 
+def test_cache_setting_of_the_command_line_holds_for_the_discrepancy_command(tmp_path,
+                                                                            monkeypatch):
+    """``JAXMDRL_CACHE_DIR`` decides the compilation cache of every command: ``off`` leaves
+    none (the discrepancy command used to turn one on in another folder), a folder is used.
+    The refused data file stops the command before anything compiles."""
+    import jax
+
+    p = tmp_path / "bad.npz"
+    np.savez(p, qpos=np.full((2, 6, 2), np.nan), qvel=np.zeros((2, 6, 2)),
+             ctrl=np.zeros((2, 6, 1)), dt=0.02)
+    argv = ["discrepancy", "--model", CARTPOLE, "--data", str(p), "--out", str(tmp_path / "o")]
+    prev = jax.config.jax_compilation_cache_dir
+    try:
+        for setting, want in (("off", None), (str(tmp_path / "cache"), str(tmp_path / "cache"))):
+            monkeypatch.setenv("JAXMDRL_CACHE_DIR", setting)
+            jax.config.update("jax_compilation_cache_dir", None)
+            assert cli_main(argv) == 2
+            assert jax.config.jax_compilation_cache_dir == want, setting
+    finally:
+        jax.config.update("jax_compilation_cache_dir", prev)
+
+
 def test_parse_effect_and_corrected_mjcf(cartpole):
     assert dc.parse_effect("coulomb_friction:joint:slider=0.8") == ("coulomb_friction", "joint:slider", 0.8)
     with pytest.raises(UsageError):

@@ -91,7 +91,6 @@ def run(args) -> int:
         lib = dc.build_library(m)
         for name, target, _ in effects:
             lib.find(name, target)  # one-line error for an effect that does not apply
-    _enable_cache()
     if args.data is not None:
         meas = dc.load_measured(args.data, m)
     else:
@@ -146,15 +145,3 @@ def run(args) -> int:
             "replicates": []})
     return 0
 
-
-def _enable_cache() -> None:
-    """Reuse compiled MJX programs across runs (the same cache folder as the tests)."""
-    if os.environ.get("JAXMDRL_NO_JAX_CACHE"):
-        return
-    import jax
-
-    if not jax.config.jax_compilation_cache_dir:
-        path = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
-        os.makedirs(path, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
