@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import tempfile
+import zipfile
 from typing import Any
 
 import jax
@@ -172,6 +173,8 @@ def write_json_atomic(path: str, obj: Any) -> None:
 def load_npz(path: str, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     """Load an ``.npz`` into a dict, with one-line errors for a missing file or key."""
     check(os.path.exists(path), f"file not found: {path!r} (check the path)")
+    check(zipfile.is_zipfile(path), f"{path!r} is not an .npz archive (the zip of arrays "
+                                    "that numpy.savez writes); check the path")
     try:
         with np.load(path, allow_pickle=False) as f:
             out = {k: f[k] for k in f.files}

@@ -246,7 +246,7 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys):
     assert cli_main(["ite", "--damage", "leg-9", "--seeds", "1"]) == 2  # one-line usage error
 
 
-def test_map_elites_command_writes_a_consistent_map(tmp_path):
+def test_map_elites_command_writes_a_consistent_map(tmp_path, capsys):
     out, js = tmp_path / "map.npz", tmp_path / "map.json"
     assert cli_main(["map-elites", "--task", "hexapod-duty", "--evals", "48", "--batch", "24",
                      "--backend", "native", "--out", str(out), "--json", str(js),
@@ -293,9 +293,16 @@ def test_map_elites_command_writes_a_consistent_map(tmp_path):
                      "--out", str(tmp_path / "bad.npz")]) == 2
     for bad in (["--algorithm", "cma-mae", "--learning-rate", "0"],
                 ["--algorithm", "cma-mae", "--threshold-min=-inf"],
-                ["--threshold-min=-1"], ["--learning-rate", "0.1"]):  # map-elites has none
+                ["--threshold-min=-1"], ["--learning-rate", "0.1"],  # map-elites has none
+                ["--batch", "0"], ["--chunk", "0"], ["--chunk", "-2"]):
         assert cli_main(["map-elites", "--evals", "8", *bad,
                          "--out", str(tmp_path / "bad.npz")]) == 2, bad
+    # a map that is not an .npz archive: one line that says so
+    (tmp_path / "notes.npz").write_text("not a map")
+    capsys.readouterr()
+    assert cli_main(["ite", "--map", str(tmp_path / "notes.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not an .npz archive" in err[0], err
 
 
 def test_command_says_which_acceptance_condition_a_damage_misses():

@@ -116,14 +116,16 @@ def run(args) -> int:
     check(not args.resume or os.path.exists(args.out),
           f"--resume: {args.out!r} does not exist (drop --resume to start a new map)")
     gpu = jax.devices()[0].platform != "cpu"
-    batch = args.batch or (4096 if gpu else 256)
+    # None: the device's default; 0 or less is refused, not read as "default"
+    batch = args.batch if args.batch is not None else (4096 if gpu else 256)
     check(batch >= 1, f"--batch must be >= 1, got {batch}")
     check(args.epsilon is None or args.epsilon >= 0,
           f"--epsilon must be >= 0 (metres of fitness), got {args.epsilon}")
     check(0.0 < args.mutation_rate <= 1.0,
           f"--mutation-rate must be in (0, 1], got {args.mutation_rate}")
     check(2 <= args.values <= 65536, f"--values must be in [2, 65536], got {args.values}")
-    chunk = args.chunk or (20 if gpu else 4)
+    chunk = args.chunk if args.chunk is not None else (20 if gpu else 4)
+    check(chunk >= 1, f"--chunk must be >= 1, got {chunk}")
     spec = TASKS[args.task]
     evaluate, host, backend = hexapod_evaluator(args.task, args.backend, args.physics)
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
