@@ -15,6 +15,7 @@ from jaxmdrl.cli import main as cli_main
 from jaxmdrl.commands.ite import shipped_map_path, shipped_oracle_path
 from jaxmdrl.envs import hexapod
 from jaxmdrl.methods import ite
+from jaxmdrl.utils import UsageError
 
 
 def synthetic_map(seed=0, n=8, fill=0.8, dtype=jnp.float32):
@@ -79,6 +80,23 @@ def _reference_inputs(archive):
     mask = np.isfinite(np.asarray(archive.fitness))
     prior = np.where(mask, np.asarray(archive.fitness), 0.0)
     return np.asarray(archive.descriptors), prior, mask
+
+
+def test_settings_that_make_no_sense_are_refused_in_one_line(capsys):
+    archive, table = synthetic_map(0)
+    for bad in (dict(kappa=-1.0), dict(lengthscale=0.0), dict(stop_ratio=0.0),
+                dict(noise=0.0), dict(obs_noise=-0.1), dict(max_trials=0), dict(episode_s=0.0)):
+        name = next(iter(bad))
+        with pytest.raises(UsageError, match=name):
+            ite.adapt_table(jax.random.key(0), archive, jnp.asarray(table),
+                            ite.ITEConfig(**bad))
+    # the paper's settings, and the stop rule switched off (ratio above 1), pass
+    assert ite.ITEConfig().validate() == ite.ITEConfig()
+    ite.ITEConfig(stop_ratio=2.0, kappa=0.0).validate()
+    capsys.readouterr()
+    assert cli_main(["ite", "--kappa", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "kappa must be >= 0" in err[0], err
 
 
 @pytest.mark.x64

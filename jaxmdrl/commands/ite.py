@@ -98,7 +98,7 @@ def run(args) -> int:
     config = ite.ITEConfig(max_trials=args.max_trials, stop_ratio=args.stop_ratio,
                            lengthscale=args.lengthscale, kappa=args.kappa,
                            exclude_tried=args.no_repeat,
-                           obs_noise=args.obs_noise, episode_s=episode_s)
+                           obs_noise=args.obs_noise, episode_s=episode_s).validate()
     cache = args.oracle_cache or (shipped_oracle_path() if args.map is None
                                   else os.path.splitext(path)[0] + ".oracle.npz")
     tables = ite.load_oracle_cache(cache, archive, backend, episode_s)

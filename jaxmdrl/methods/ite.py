@@ -60,9 +60,23 @@ class ITEConfig:
     episode_s: float = static_field(default=5.0)
     exclude_tried: bool = static_field(default=False)
 
+    def validate(self) -> "ITEConfig":
+        """One-line :class:`~jaxmdrl.utils.UsageError` for a setting that makes no sense."""
+        check(self.max_trials >= 1, f"max_trials must be >= 1, got {self.max_trials}")
+        check(self.stop_ratio > 0, f"stop_ratio must be > 0 (0.9 in the paper; above 1 the "
+                                   f"stop rule never fires), got {self.stop_ratio}")
+        check(self.lengthscale > 0, f"lengthscale must be > 0 (0.4 in the paper), got "
+                                    f"{self.lengthscale}")
+        check(self.noise > 0, f"noise (a variance) must be > 0, got {self.noise}")
+        check(self.kappa >= 0, f"kappa must be >= 0 (0.05 in the paper), got {self.kappa}")
+        check(self.obs_noise >= 0, f"obs_noise must be >= 0, got {self.obs_noise}")
+        check(self.episode_s > 0, f"episode_s must be > 0, got {self.episode_s}")
+        return self
+
 
 def _bo_setup(archive: MapElitesArchive, config: ITEConfig):
     """GP params (map fitness as prior mean), candidate space (filled cells), BO config."""
+    config.validate()
     filled = archive.filled
     prior_table = jnp.where(filled, archive.fitness, 0.0)
     tess = archive.tessellation
