@@ -101,6 +101,15 @@ def test_cli_refuses_bad_file_with_one_line(tmp_path, capsys):
                      "--out", str(tmp_path / "o"), "--no-progress"])
     assert code == 2
     assert "--effects: unknown effect 'stiction'" in capsys.readouterr().err
+    # settings that make no sense: one line each, before anything is synthesised
+    for bad, says in ((["--noise", "-1", "0"], "--noise must be >= 0"),
+                      (["--max-effects", "0"], "--max-effects must be >= 1"),
+                      (["--dt", "-0.02"], "not a positive multiple of the model's timestep")):
+        code = cli_main(["discrepancy", "--model", CARTPOLE, "--synthesize",
+                         "armature:joint:slider=0.1", "--out", str(tmp_path / "o"),
+                         "--no-progress", *bad])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and says in err[0], (bad, err)
 
 
 def test_cache_setting_of_the_command_line_holds_for_the_discrepancy_command(tmp_path,

@@ -248,3 +248,4 @@ def test_command_groups_replicates_without_changing_results(tmp_path):
     assert 0.0 < out[9]["success_rate"] <= 1.0 and out[9]["actions_median"] >= 1.0
     # bad input is one clear line and exit status 2
     assert main(["rte", "--backend", "kinematic", "--group", "0"]) == 2
+    assert main(["rte", "--backend", "kinematic", "--map-iterations", "0"]) == 2

@@ -75,6 +75,8 @@ def run(args) -> int:
 
     check(args.horizon >= 1, f"--horizon must be >= 1, got {args.horizon}")
     check(args.max_delay_samples >= 1, f"--max-delay-samples must be >= 1, got {args.max_delay_samples}")
+    check(args.max_effects >= 1, f"--max-effects must be >= 1, got {args.max_effects}")
+    check(min(args.noise) >= 0, f"--noise must be >= 0, got {list(args.noise)}")
     m = _load_model(args.model)
     from jaxmdrl import discrepancy as dc
 

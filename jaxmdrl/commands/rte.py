@@ -49,6 +49,7 @@ def _setup(args):
 
     from jaxmdrl.methods import rte
 
+    check(args.map_iterations >= 1, f"--map-iterations must be >= 1, got {args.map_iterations}")
     if args.robot == "diffdrive":
         from jaxmdrl.envs import diffdrive
 

@@ -94,7 +94,10 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
     h = float(m.opt.timestep)
     dt = 2 * h if dt is None else float(dt)
     n_sub = int(round(dt / h))
-    check(n_sub >= 1 and abs(n_sub * h - dt) < 1e-9, f"dt = {dt} is not a multiple of the timestep {h}")
+    check(dt > 0 and n_sub >= 1 and abs(n_sub * h - dt) < 1e-9,
+          f"dt = {dt} is not a positive multiple of the model's timestep {h}")
+    check(qpos_noise >= 0 and qvel_noise >= 0,
+          f"sensor noise must be >= 0, got qpos {qpos_noise}, qvel {qvel_noise}")
     if ctrl is None:
         ctrl = excitation(rng, m0, N, T, dt, amplitude)
     ctrl = np.asarray(ctrl, float)
