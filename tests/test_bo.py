@@ -12,6 +12,7 @@ import pytest
 from scipy.stats import norm
 
 from jaxmdrl import bo, gp
+from jaxmdrl.utils import UsageError
 
 
 # --------------------------------------------------------------------------- acquisitions
@@ -100,6 +101,22 @@ def test_stop_ratio_and_done_state_is_frozen():
     _, s_while = jax.jit(lambda k: jax.lax.while_loop(lambda c: ~c[1].done, body, (k, s0)))(
         jax.random.key(1))
     assert int(s_while.num_trials) == 1 and int(s_while.best_index) == 3
+
+
+def test_settings_and_data_that_make_no_sense_are_refused_in_one_line():
+    space = bo.Box(jnp.zeros(2), jnp.ones(2))
+    params = gp.init_params(gp.Matern52ARD.create(2), gp.DataMean(), 1, noise=1e-3)
+    for bad in (dict(max_trials=0), dict(num_init=11, max_trials=10), dict(num_init=-1),
+                dict(stop_ratio=0.0), dict(hp_period=-1), dict(num_starts=0),
+                dict(learning_rate=0.0), dict(output=-1)):
+        with pytest.raises(UsageError, match=next(iter(bad))):
+            bo.bo_init(params, space, bo.BOConfig(**bad))
+    bo.bo_init(params, space, bo.BOConfig(max_trials=10, num_init=10, stop_ratio=0.9))
+    # GP data: the rows of X and Y must match
+    with pytest.raises(UsageError, match="X has 5 points but Y has 4 rows"):
+        gp.data_from_arrays(jnp.zeros((5, 2)), jnp.zeros((4, 1)))
+    with pytest.raises(UsageError, match="capacity 3 < number of points 5"):
+        gp.data_from_arrays(jnp.zeros((5, 2)), jnp.zeros(5), capacity=3)
 
 
 def test_bo_step_compiles_once():

@@ -16,6 +16,7 @@ import pytest
 
 from cmaes_reference import SIGMA0, jax_funcs, pycma_evals, x0_for
 from jaxmdrl import cmaes
+from jaxmdrl.utils import UsageError
 
 FUNCS = jax_funcs()
 SEEDS = 5
@@ -201,6 +202,13 @@ def test_ipop_rastrigin_within_1p5x_of_pycma():
 
 
 # --- restarts ------------------------------------------------------------------------------
+
+def test_nonpositive_step_size_is_refused_in_one_line():
+    with pytest.raises(UsageError, match="sigma0 must be > 0, got -1.0"):
+        cmaes.minimize(lambda X: jnp.sum(X ** 2, -1), jnp.zeros(3), -1.0, jax.random.key(0))
+    with pytest.raises(UsageError, match="sigma0 must be > 0"):
+        cmaes.init(jnp.zeros(3), 0.0, cmaes.CMAESConfig(dim=3))
+
 
 def test_ipop_restarts_double_population_on_flat_function():
     """f = 0: every restart ends by tolfun after exactly L = 10 + ceil(30 D / lam)

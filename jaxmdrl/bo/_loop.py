@@ -23,7 +23,7 @@ from jaxmdrl.bo._acquisition import UCB
 from jaxmdrl.bo._optimize import Box, Candidates, argmax_box, argmax_candidates
 from jaxmdrl.gp import (FitConfig, GPParams, GPPosterior, append, condition, data_init, fit,
                         predict_mean)
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import check, dataclass, static_field
 
 
 @dataclass
@@ -56,6 +56,22 @@ class BOConfig:
     output: int = static_field(default=0)
     exclude_tried: bool = static_field(default=False)
 
+    def validate(self) -> "BOConfig":
+        """One-line :class:`~jaxmdrl.utils.UsageError` for settings that make no sense."""
+        check(self.max_trials >= 1, f"max_trials must be >= 1, got {self.max_trials}")
+        check(0 <= self.num_init <= self.max_trials,
+              f"num_init must be in [0, max_trials = {self.max_trials}], got {self.num_init}")
+        check(self.stop_ratio is None or self.stop_ratio > 0,
+              f"stop_ratio must be > 0 or None (off), got {self.stop_ratio}")
+        check(self.hp_period >= 0, f"hp_period must be >= 0 (0: never refit), got "
+                                   f"{self.hp_period}")
+        check(self.num_samples >= 1 and self.num_starts >= 1 and self.steps >= 0,
+              f"the box optimiser needs num_samples >= 1, num_starts >= 1, steps >= 0; got "
+              f"{self.num_samples}, {self.num_starts}, {self.steps}")
+        check(self.learning_rate > 0, f"learning_rate must be > 0, got {self.learning_rate}")
+        check(self.output >= 0, f"output must be >= 0, got {self.output}")
+        return self
+
 
 @dataclass
 class BOState:
@@ -78,6 +94,7 @@ class BOState:
 
 def bo_init(params: GPParams, space, config: BOConfig) -> BOState:
     """An empty BO state for ``space`` (:class:`Box` or :class:`Candidates`)."""
+    config.validate()
     dtype = space.lower.dtype if isinstance(space, Box) else space.points.dtype
     data = data_init(config.max_trials, space.dim, params.num_outputs, dtype)
     post = condition(params, data)

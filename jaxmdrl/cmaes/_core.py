@@ -25,6 +25,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxmdrl.utils import check, dataclass, full_precision, static_field
 
@@ -330,6 +331,8 @@ def init(x0, sigma0, config: CMAESConfig, lower=None, upper=None,
     lam = jnp.asarray(config.lam0, jnp.int32)
     zero_i = jnp.asarray(0, jnp.int32)
     inf = jnp.asarray(jnp.inf, dtype)
+    if not isinstance(sigma0, jax.core.Tracer):  # checked when concrete
+        check(bool(np.all(np.asarray(sigma0) > 0)), f"sigma0 must be > 0, got {sigma0}")
     sigma0 = jnp.asarray(sigma0, dtype)
     return CMAESState(
         mean=x0, sigma=sigma0, C=jnp.eye(D, dtype=dtype), B=jnp.eye(D, dtype=dtype),

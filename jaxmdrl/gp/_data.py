@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxmdrl.utils import dataclass
+from jaxmdrl.utils import check, dataclass
 
 
 @dataclass
@@ -45,10 +45,12 @@ def data_from_arrays(X, Y, capacity: int | None = None) -> GPData:
     Y = jnp.asarray(Y, X.dtype)
     if Y.ndim == 1:
         Y = Y[:, None]
+    check(X.ndim == 2 and Y.ndim == 2, f"X must be [N, D] and Y [N, E] or [N]; got X "
+                                       f"{tuple(X.shape)}, Y {tuple(Y.shape)}")
     n = X.shape[0]
+    check(Y.shape[0] == n, f"X has {n} points but Y has {Y.shape[0]} rows")
     capacity = n if capacity is None else capacity
-    if capacity < n:
-        raise ValueError(f"capacity {capacity} < number of points {n}")
+    check(capacity >= n, f"capacity {capacity} < number of points {n}")
     data = data_init(capacity, X.shape[1], Y.shape[1], X.dtype)
     return data_add_batch(data, X, Y)
 
