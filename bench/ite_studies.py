@@ -1,0 +1,160 @@
+"""Two hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
+
+``servo``: does servo strength decide it?
+
+The hypothesis (docs/ite_findings.md, "Servo strength"): the hexapod's servos are as weak as
+the real MX-28 (kp 10 N m/rad, about 2.5 N m at a 0.25 rad error), so a robot that loses a leg
+also loses 10 % of its weight and can walk faster than it did on six legs; a prior built on six
+legs cannot rank such a gait first. Stiffer servos (Cully et al.'s DART simulation drives
+velocity servos with a 30 N m effort limit) should remove that effect.
+
+For each KP:KV pair this script swaps the servo gains of ``hexapod.xml`` (every other line
+unchanged), builds a map with the shipped map's recipe (``map-elites``, 32,768 native
+evaluations, batch 256) and runs ``jaxmdrl ite`` on all six single-leg removals, writing the
+command's own JSON files to OUT (``ite_tally.py OUT/*_ite.json`` tabulates them). ``--sensitivity``
+instead prints, per pair, the share of valid episodes among 256 random gaits and how far a
+1 % longer tibia moves the 5-s distance of the 50 best (a measure of how chaotic the gaits are).
+
+``oracle``: is the oracle (the map's best gait on the damaged robot) luck? For each single-leg
+removal it replays the 30 best gaits of a map on the damaged robot with every tibia 1 % shorter
+and 1 % longer, and prints whether the oracle gait stays the best and how many of the 90 %
+band stay in it (the map's oracle table is used when it has one, as the shipped map does).
+
+    python bench/ite_studies.py servo --out DIR [--seed 0] [--evals 32768] 20:2 30:3
+    python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
+    python bench/ite_studies.py oracle [MAP.npz]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import numpy as np  # noqa: E402
+
+from jaxmdrl.envs import hexapod  # noqa: E402
+
+SHIPPED_SERVO = '<position kp="10" kv="1.0"/>'
+
+
+def use_servo(kp: float, kv: float, folder: str) -> str:
+    """Point the hexapod module at a copy of its XML with the servo gains (kp, kv). Call it
+    once per process, before anything loads the model (the models are cached)."""
+    with open(hexapod.XML_PATH) as f:
+        text = f.read()
+    if SHIPPED_SERVO not in text:
+        raise SystemExit(f"ite_studies: {SHIPPED_SERVO!r} not found in hexapod.xml; "
+                         "update SHIPPED_SERVO to the XML's servo default")
+    path = os.path.join(folder, f"hexapod_kp{kp:g}_kv{kv:g}.xml")
+    with open(path, "w") as f:
+        f.write(text.replace(SHIPPED_SERVO, f'<position kp="{kp:g}" kv="{kv:g}"/>'))
+    hexapod.XML_PATH = path
+    return path
+
+
+def sensitivity(kp: float, kv: float) -> str:
+    import jax
+    import jax.numpy as jnp
+
+    g = np.asarray(hexapod.random_genotypes(jax.random.key(0), 256))
+    base = hexapod.evaluate_outcome(g, "none", backend="native")
+    longer = hexapod.intact().replace(tibia_scale=jnp.full(6, 1.01, jnp.float32))
+    moved = hexapod.evaluate_outcome(g, longer, backend="native")
+    f0, f1 = np.asarray(base.forward), np.asarray(moved.forward)
+    top = np.argsort(-np.where(np.asarray(base.valid), f0, -np.inf))[:50]
+    return (f"kp {kp:g} kv {kv:g}: valid {np.mean(base.valid):.0%}, best random gait "
+            f"{f0[top[0]]:.2f} m, 1 % tibia moves the 50 best by a median "
+            f"{100 * np.median(np.abs(f1[top] - f0[top])):.2f} cm")
+
+
+def oracle_robustness(map_path: str, top: int = 30) -> None:
+    import jax.numpy as jnp
+
+    m = np.load(map_path)
+    filled = np.flatnonzero(np.isfinite(m["fitness"]))
+    table = map_path.replace("_map.npz", "_oracle.npz")
+    oracle = np.load(table) if os.path.exists(table) and table != map_path else None
+    for leg in range(hexapod.N_LEGS):
+        name = f"leg-{leg}"
+        if oracle is not None:
+            dist = oracle[f"oracle/{name}"][filled]
+        else:
+            dist = np.asarray(hexapod.evaluate_outcome(m["genotypes"][filled], name,
+                                                       backend="native").forward)
+        best = filled[np.argsort(-dist)[:top]]       # nominal order: the oracle gait first
+        runs = []
+        for s in (0.99, 1.0, 1.01):
+            d = hexapod.remove_leg(leg).replace(tibia_scale=jnp.full(6, s, jnp.float32))
+            runs.append(np.asarray(hexapod.evaluate_outcome(m["genotypes"][best], d,
+                                                            backend="native").forward))
+        R = np.stack(runs)                            # [3 tibia scales, top]
+        band = [R[i] >= 0.9 * R[i].max() for i in range(3)]
+        moved = np.median(np.abs(R[[0, 2]] - R[1]), axis=1)
+        print(f"{name}: oracle {R[1].max():.3f} m; the oracle gait / the best at tibia x0.99, "
+              f"x1.01: {R[0, 0] / R[0].max():.2f}, {R[2, 0] / R[2].max():.2f}; band "
+              f"{band[1].sum()}, of which {np.sum(band[0] & band[1] & band[2])} stay in it at "
+              f"both; the {top} best move by a median {100 * moved[0]:.1f} / "
+              f"{100 * moved[1]:.1f} cm", flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="study", required=True)
+    sv = sub.add_parser("servo", help="maps and IT&E with other servo gains")
+    sv.add_argument("pairs", nargs="+", help="KP:KV servo gains, e.g. 20:2")
+    sv.add_argument("--out", help="folder for the maps and the JSON files")
+    sv.add_argument("--seed", type=int, default=0)
+    sv.add_argument("--evals", type=int, default=32768)
+    sv.add_argument("--sensitivity", action="store_true")
+    orc = sub.add_parser("oracle", help="is the damaged robot's best gait luck?")
+    orc.add_argument("map", nargs="?", default=os.path.join(
+        os.path.dirname(hexapod.__file__), "..", "data", "hexapod_map.npz"))
+    argv = sys.argv[1:] if argv is None else argv
+    a = ap.parse_args(argv)
+    if a.study == "oracle":
+        if not os.path.exists(a.map):
+            ap.error(f"no map at {a.map}")
+        oracle_robustness(a.map)
+        return 0
+    try:
+        pairs = [tuple(float(v) for v in p.split(":")) for p in a.pairs]
+        assert all(len(p) == 2 and p[0] > 0 and p[1] > 0 for p in pairs)
+    except (ValueError, AssertionError):
+        sv.error("each pair is KP:KV with two positive numbers, e.g. 20:2")
+    if not a.sensitivity and not a.out:
+        sv.error("--out DIR is needed (or --sensitivity)")
+    if len(pairs) > 1:   # one process per pair: the hexapod model is cached per process
+        rest = [x for x in argv if x not in a.pairs]
+        for p in a.pairs:
+            rc = subprocess.call([sys.executable, __file__, *rest, p])
+            if rc:
+                return rc
+        return 0
+    from jaxmdrl import cli
+
+    folder = a.out or tempfile.mkdtemp()
+    os.makedirs(folder, exist_ok=True)
+    (kp, kv), = pairs
+    use_servo(kp, kv, folder)
+    if a.sensitivity:
+        print(sensitivity(kp, kv), flush=True)
+        return 0
+    stem = os.path.join(folder, f"servo_kp{kp:g}_kv{kv:g}_s{a.seed}_{a.evals}")
+    if not os.path.exists(stem + "_map.npz"):
+        rc = cli.main(["map-elites", "--task", "hexapod-duty", "--evals", str(a.evals),
+                       "--batch", "256", "--seed", str(a.seed), "--backend", "native",
+                       "--out", stem + "_map.npz", "--json", stem + "_map.json",
+                       "--no-progress"])
+        if rc:
+            return rc
+    return cli.main(["ite", "--map", stem + "_map.npz", "--damage", "leg-0..leg-5",
+                     "--seeds", "10", "--json", stem + "_ite.json"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
