@@ -29,17 +29,27 @@ def _command_modules():
     return mods
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is ONE line on stderr (what is wrong, and where the
+    options are listed) and exit status 2, instead of the usage block and the error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxmdrl",
         description="Micro-data reinforcement learning for robots, in JAX.",
     )
     parser.add_argument("--version", action="version", version=f"jaxmdrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.commands = {}
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
+        parser.commands[mod.NAME] = p
     return parser
 
 
@@ -50,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
     quiet_import_mjx()
     use_compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:   # said by the subcommand's parser, which lists its own options
+        parser.commands.get(args.command, parser).error(
+            f"unrecognized arguments: {' '.join(unknown)}")
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

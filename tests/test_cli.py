@@ -28,3 +28,25 @@ def test_command_reuses_its_compiled_programs(tmp_path):
     second = _ite(env, tmp_path / "b.json")
     assert set(os.listdir(cache)) == entries
     assert first == second
+
+
+def test_a_bad_argument_is_one_line_from_the_command_that_has_it(capsys):
+    """argparse's errors (unknown option, bad value, unknown command) are one line on stderr,
+    exit status 2, said by the subcommand whose options are wrong (argparse alone prints
+    the top-level usage for an unknown subcommand option, and a usage block always)."""
+    import pytest
+
+    from jaxmdrl.cli import main
+
+    cases = [(["ite", "--bogus", "1"], "jaxmdrl ite: error: unrecognized arguments: --bogus 1"),
+             (["ite", "--seeds", "x"], "jaxmdrl ite: error: argument --seeds: invalid int value"),
+             (["map-elites", "--task", "nope"], "jaxmdrl map-elites: error: argument --task"),
+             (["frob"], "jaxmdrl: error: argument COMMAND: invalid choice: 'frob'")]
+    for argv, says in cases:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(says), (argv, err)
+        prog = "jaxmdrl" if argv == ["frob"] else f"jaxmdrl {argv[0]}"
+        assert err[0].endswith(f"(see `{prog} --help`)"), err

@@ -1,0 +1,1 @@
+"""One module per ``jaxmdrl`` subcommand (discovered by :mod:`jaxmdrl.cli`)."""

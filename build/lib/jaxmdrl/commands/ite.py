@@ -1,0 +1,159 @@
+"""``jaxmdrl ite``: damage recovery with Intelligent Trial and Error on a MAP-Elites map.
+
+For each damage, the whole map is first evaluated on the damaged robot (the oracle: the
+best any gait of the map can do; cached next to the map), then IT&E adapts from the map
+with ``--seeds`` replicates per damage, all damages x seeds in one vmapped, jitted call
+whose trials read the damaged robot's (deterministic) outcome of the gait tried.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+NAME = "ite"
+HELP = "adapt a damaged hexapod with IT&E (map-based Bayesian optimisation)"
+
+
+def shipped_map_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "hexapod_map.npz")
+
+
+def shipped_oracle_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "data",
+                        "hexapod_oracle.npz")
+
+
+def acceptance_misses(s: dict) -> list[str]:
+    """Which of issue 4's conditions (>= 0.9 of the oracle, <= 15 trials, faster than the
+    intact robot's best gait) a damage's summary misses; empty = accepted."""
+    ratio = s["ratio_to_oracle_median"]
+    misses = []
+    if ratio is None:
+        misses.append("no valid trial")
+    elif ratio < 0.9:  # a third decimal where two would round the miss up (0.899, not 0.90)
+        misses.append(f"ratio {ratio:.{2 if round(ratio, 2) < 0.9 else 3}f}")
+    if s["trials_median"] > 15:
+        misses.append(f"{s['trials_median']:g} trials")
+    if not s["beats_baseline"]:
+        misses.append("= baseline, which is the oracle" if s["baseline_speed"] >= s["oracle_speed"]
+                      else "not above baseline")
+    return misses
+
+
+def _fmt(x, spec: str) -> str:
+    """``x`` formatted by ``spec``, or a dash of the same width when it is None (no valid trial)."""
+    return format(x, spec) if x is not None else format("-", spec.split(".")[0].rstrip("df"))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--map", default=None,
+                   help="map from `jaxmdrl map-elites --task hexapod-duty` (default: the "
+                        "small map shipped with the package)")
+    p.add_argument("--damage", default="leg-0..leg-5",
+                   help="damages, e.g. leg-0..leg-5, leg-2, short-1, lock-4, weak-7 "
+                        "(comma-separated)")
+    p.add_argument("--seeds", type=int, default=10, help="replicates per damage")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=("auto", "mjx", "native"), default="auto",
+                   help="simulator of the damaged robot (auto: native on CPU, MJX on GPU)")
+    p.add_argument("--max-trials", type=int, default=20)
+    p.add_argument("--stop-ratio", type=float, default=0.9)
+    p.add_argument("--lengthscale", type=float, default=0.4)
+    p.add_argument("--kappa", type=float, default=0.05)
+    p.add_argument("--no-repeat", action="store_true",
+                   help="never re-try a gait already tried (the original may repeat its "
+                        "best gait until the stop rule fires)")
+    p.add_argument("--obs-noise", type=float, default=0.05,
+                   help="relative sd of multiplicative noise on each measured distance "
+                        "(what makes the seeds differ: the simulator is deterministic)")
+    p.add_argument("--oracle-cache", default=None,
+                   help="cache of the damaged robot's evaluation of the whole map (default: "
+                        "MAP.oracle.npz, or the shipped cache for the shipped map)")
+    p.add_argument("--json", default=None, help="write the results (CONTRACTS.md)")
+
+
+def run(args) -> int:
+    import jax
+
+    from jaxmdrl import qd
+    from jaxmdrl.envs.backends import resolve_backend
+    from jaxmdrl.envs.hexapod import damage_from_name
+    from jaxmdrl.methods import ite
+    from jaxmdrl.utils import check, device_description, write_json_atomic
+
+    path = args.map or shipped_map_path()
+    state, meta, _ = qd.load_archive(path)
+    archive = state.archive
+    check(meta.get("env_task", "duty") == "duty" and archive.genotypes.shape[-1] == 36,
+          f"{path!r} is not a hexapod-duty map (build one with `jaxmdrl map-elites --task "
+          "hexapod-duty`)")
+    check(bool(archive.filled.any()), f"{path!r} holds an empty map")
+    damages = ite.expand_damages(args.damage)
+    for d in damages:
+        damage_from_name(d)  # one-line error for an unknown damage
+    check(args.seeds >= 1 and args.max_trials >= 1, "--seeds and --max-trials must be >= 1")
+    backend = resolve_backend(args.backend)
+    episode_s = float(meta.get("episode_s", 5.0))
+    config = ite.ITEConfig(max_trials=args.max_trials, stop_ratio=args.stop_ratio,
+                           lengthscale=args.lengthscale, kappa=args.kappa,
+                           exclude_tried=args.no_repeat,
+                           obs_noise=args.obs_noise, episode_s=episode_s).validate()
+    cache = args.oracle_cache or (shipped_oracle_path() if args.map is None
+                                  else os.path.splitext(path)[0] + ".oracle.npz")
+    tables = ite.load_oracle_cache(cache, archive, backend, episode_s)
+    missing = [d for d in damages if d not in tables]
+    t0 = time.perf_counter()
+    if missing:
+        print(f"evaluating the map's {int(archive.filled.sum())} gaits on "
+              f"{len(missing)} damaged robot(s) ({backend}) for the oracle ...", flush=True)
+        for d in missing:
+            tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s,
+                                         physics=meta.get("physics", "default"))
+        ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
+    t1 = time.perf_counter()
+    summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,
+                                           args.seeds, config, backend, tables)
+    t2 = time.perf_counter()
+    print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
+          f"{'baseline':>8} {'random15':>8} {'pctile':>6} {'band':>5} {'rank':>5}  issue 4 "
+          "(>= 0.9 oracle, <= 15 trials, beats baseline)")
+    ok_all = True
+    for s in summaries:
+        misses = acceptance_misses(s)
+        ok_all &= not misses
+        print(f"{s['damage']:<10} {s['trials_median']:>6.1f} {_fmt(s['speed_found_median'], '>9.4f')} "
+              f"{s['oracle_speed']:>7.4f} {_fmt(s['ratio_to_oracle_median'], '>6.3f')} "
+              f"{s['baseline_speed']:>8.4f} {s['random_search_15_speed_median']:>8.4f} "
+              f"{_fmt(s['percentile_in_map_median'], '>6.3f')} {s['oracle_band_size']:>5d} "
+              f"{_fmt(s['oracle_band_first_prior_rank'], '>5d')}  "
+              f"{'NOT MET (' + '; '.join(misses) + ')' if misses else 'ok'}")
+    print(f"speeds in m/s; oracle = best gait of the map on the damaged robot; baseline = the "
+          f"intact robot's best gait on it; random15 = best of 15 random map gaits (median); "
+          f"pctile = share of the map's gaits slower than IT&E's on the damaged robot; "
+          f"band = gaits within 90 % of the oracle; rank = the first one's rank in the map's "
+          f"prior (0 = the intact robot's best; past ~10, IT&E rarely reaches the band)\n"
+          f"oracle {t1 - t0:.1f} s, adaptation of {len(replicates)} replicates {t2 - t1:.1f} s")
+    if args.json:
+        out = {"command": NAME, "device": device_description(), "seed": args.seed,
+               "config": {"map": path, "damages": damages, "seeds": args.seeds,
+                          "backend": backend, "max_trials": args.max_trials,
+                          "stop_ratio": args.stop_ratio, "lengthscale": args.lengthscale,
+                          "noise": config.noise, "kappa": args.kappa,
+                          "no_repeat": args.no_repeat,
+                          "obs_noise": args.obs_noise, "episode_s": episode_s},
+               "replicates": replicates, "all_accepted": ok_all,
+               "oracle_s": t1 - t0, "adapt_s": t2 - t1}
+        if len(summaries) == 1:
+            out["summary"] = summaries[0]
+        else:
+            out["summaries"] = summaries
+            out["summary"] = {
+                "damage": ",".join(damages),
+                "trials_median": max(s["trials_median"] for s in summaries),
+                "ratio_to_oracle_median": min(s["ratio_to_oracle_median"] or 0.0
+                                              for s in summaries),
+                "note": "worst damage's trials_median and ratio_to_oracle_median; "
+                        "per damage under 'summaries'"}
+        write_json_atomic(args.json, out)
+    return 0
