@@ -37,8 +37,32 @@ from threadpoolctl import threadpool_limits  # noqa: E402  (scikit-learn's depen
 threadpool_limits(1, user_api="blas")   # in case NumPy was loaded before this file
 
 _CACHE = os.environ.get("JAXMDRL_JAX_CACHE", os.path.expanduser("~/.cache/jaxmdrl-jax"))
+
+
+def drop_orphan_cache_entries(folder: str) -> list[str]:
+    """Remove compiled programs that lack their access-time file, and return their names.
+
+    JAX's LRU cache writes ``KEY-cache`` and then ``KEY-atime``. A process killed between
+    the two (a Ctrl-C'd or timed-out run) leaves an orphan, and from then on every write to
+    the folder fails (its eviction scan reads the missing file: "Error writing persistent
+    compilation cache entry ... FileNotFoundError"), so every later run compiles everything
+    again. Run before any worker starts (the suite's controller process)."""
+    dropped = []
+    for name in os.listdir(folder):
+        if name.endswith("-cache") and not os.path.exists(
+                os.path.join(folder, name[: -len("-cache")] + "-atime")):
+            try:
+                os.remove(os.path.join(folder, name))
+                dropped.append(name)
+            except FileNotFoundError:
+                pass
+    return dropped
+
+
 if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x64_subset.py)
     os.makedirs(_CACHE, exist_ok=True)
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        drop_orphan_cache_entries(_CACHE)
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     # a size bound turns on JAX's LRU cache, which locks the folder for every read and write
     # (several processes share it: the workers and the notebook kernels)

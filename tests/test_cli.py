@@ -50,3 +50,27 @@ def test_a_bad_argument_is_one_line_from_the_command_that_has_it(capsys):
         assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(says), (argv, err)
         prog = "jaxmdrl" if argv == ["frob"] else f"jaxmdrl {argv[0]}"
         assert err[0].endswith(f"(see `{prog} --help`)"), err
+
+
+def test_an_orphan_compiled_program_no_longer_stops_the_suite_cache_from_writing(tmp_path):
+    """One ``-cache`` file without its ``-atime`` (a run killed between JAX's two writes)
+    makes every later write of JAX's LRU cache fail; conftest drops such orphans first."""
+    import warnings
+
+    from jax._src.lru_cache import LRUCache
+
+    from conftest import drop_orphan_cache_entries
+
+    cache = LRUCache(str(tmp_path), max_size=1 << 20)
+    cache.put("kept", b"program")
+    (tmp_path / "orphan-cache").write_bytes(b"half-written")
+    try:          # jax 0.10: the write fails (not asserted: a later JAX may mend it)
+        cache.put("other", b"another program")
+    except FileNotFoundError:
+        pass
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert drop_orphan_cache_entries(str(tmp_path)) == ["orphan-cache"]
+    assert not (tmp_path / "orphan-cache").exists()
+    cache.put("new", b"a third program")
+    assert cache.get("new") == b"a third program" and cache.get("kept") == b"program"
