@@ -1,1 +1,0 @@
-"""One module per ``jaxmdrl`` subcommand (discovered by :mod:`jaxmdrl.cli`)."""
