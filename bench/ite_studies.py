@@ -5,8 +5,9 @@
 The hypothesis (docs/ite_findings.md, "Servo strength"): the hexapod's servos are as weak as
 the real MX-28 (kp 10 N m/rad, about 2.5 N m at a 0.25 rad error), so a robot that loses a leg
 also loses 10 % of its weight and can walk faster than it did on six legs; a prior built on six
-legs cannot rank such a gait first. Stiffer servos (Cully et al.'s DART simulation drives
-velocity servos with a 30 N m effort limit) should remove that effect.
+legs cannot rank such a gait first. Stiffer servos (the DART simulation of the later IT&E
+code, resibots/hexapod_simu, drives velocity servos with a 30 N m effort limit) should remove
+that effect.
 
 For each KP:KV pair this script swaps the servo gains of ``hexapod.xml`` (every other line
 unchanged), builds a map with the shipped map's recipe (``map-elites``, 32,768 native

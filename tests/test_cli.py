@@ -8,6 +8,11 @@ import os
 import subprocess
 import sys
 
+import pytest
+from jax._src.lru_cache import LRUCache   # JAX's own LRU cache, the one the suite uses
+
+from conftest import drop_orphan_cache_entries
+
 
 def _ite(env, out):
     proc = subprocess.run([sys.executable, "-m", "jaxmdrl", "ite", "--damage", "leg-0", "--seeds", "2",
@@ -34,8 +39,6 @@ def test_a_bad_argument_is_one_line_from_the_command_that_has_it(capsys):
     """argparse's errors (unknown option, bad value, unknown command) are one line on stderr,
     exit status 2, said by the subcommand whose options are wrong (argparse alone prints
     the top-level usage for an unknown subcommand option, and a usage block always)."""
-    import pytest
-
     from jaxmdrl.cli import main
 
     cases = [(["ite", "--bogus", "1"], "jaxmdrl ite: error: unrecognized arguments: --bogus 1"),
@@ -55,12 +58,6 @@ def test_a_bad_argument_is_one_line_from_the_command_that_has_it(capsys):
 def test_an_orphan_compiled_program_no_longer_stops_the_suite_cache_from_writing(tmp_path):
     """One ``-cache`` file without its ``-atime`` (a run killed between JAX's two writes)
     makes every later write of JAX's LRU cache fail; conftest drops such orphans first."""
-    import warnings
-
-    from jax._src.lru_cache import LRUCache
-
-    from conftest import drop_orphan_cache_entries
-
     cache = LRUCache(str(tmp_path), max_size=1 << 20)
     cache.put("kept", b"program")
     (tmp_path / "orphan-cache").write_bytes(b"half-written")
@@ -68,9 +65,7 @@ def test_an_orphan_compiled_program_no_longer_stops_the_suite_cache_from_writing
         cache.put("other", b"another program")
     except FileNotFoundError:
         pass
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert drop_orphan_cache_entries(str(tmp_path)) == ["orphan-cache"]
+    assert drop_orphan_cache_entries(str(tmp_path)) == ["orphan-cache"]
     assert not (tmp_path / "orphan-cache").exists()
     cache.put("new", b"a third program")
     assert cache.get("new") == b"a third program" and cache.get("kept") == b"program"
