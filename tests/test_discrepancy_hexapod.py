@@ -4,8 +4,12 @@ jaxmdrl/envs/assets/hexapod.xml (whatever its servo gains are at test time); the
 runs on the unedited model.
 
 Small data (6 x 60 samples noise-free, 16 x 120 with noise; 32 training segments, a few
-candidates) so that the file is one MJX compile (~40 s CPU) plus ~15 s and ~60 s; bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and
-viscous_damping at full size, and ``--floors`` measures the floors quoted below.
+candidates) so that the file is one MJX compile plus two short analyses. Measured on the
+2-core CI machine, cold cache, this file alone (2026-12-20): 50 s of compilation and 57 s
+of run for the first case, 106-129 s of run for the second, half of it the grid screen (about
+56 replays of one chunk); under the suite's two workers, 174 s and 149 s.
+bench/discrepancy.py --models hexapod runs body_mass, actuator_gain and viscous_damping at
+full size, and ``--floors`` measures the floors quoted below.
 
 Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
 
