@@ -1,4 +1,4 @@
-"""Two hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
+"""Three hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
 
 ``servo``: does servo strength decide it?
 
@@ -21,9 +21,16 @@ removal it replays the 30 best gaits of a map on the damaged robot with every ti
 and 1 % longer, and prints whether the oracle gait stays the best and how many of the 90 %
 band stay in it (the map's oracle table is used when it has one, as the shipped map does).
 
+``legs``: would the original's leg-collision rule (a gait whose legs touch scores 0) change
+the map? This model has no leg-leg contacts, so for a map's 300 best gaits, 300 random ones
+and each damage's 90 % band it replays the gait on the intact robot in MuJoCo C and prints the
+smallest distance between the femur, tibia and foot geoms of neighbouring legs (every 2nd
+step, as the original samples contacts; capped at 5 cm).
+
     python bench/ite_studies.py servo --out DIR [--seed 0] [--evals 32768] 20:2 30:3
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
     python bench/ite_studies.py oracle [MAP.npz]
+    python bench/ite_studies.py legs [MAP.npz]
 """
 
 from __future__ import annotations
@@ -103,6 +110,53 @@ def oracle_robustness(map_path: str, top: int = 30) -> None:
               f"{100 * moved[1]:.1f} cm", flush=True)
 
 
+def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
+    import jax.numpy as jnp
+    import mujoco
+
+    m = np.load(map_path)
+    fit = np.where(np.isfinite(m["fitness"]), m["fitness"], -np.inf)
+    order = np.argsort(-fit)[: int(np.isfinite(fit).sum())]
+    prior_rank = {int(c): r for r, c in enumerate(order)}
+    groups = {f"{top} best": order[:top],
+              f"{top} random": np.random.default_rng(0).choice(order, min(top, order.size),
+                                                             replace=False)}
+    table = map_path.replace("_map.npz", "_oracle.npz")
+    if os.path.exists(table) and table != map_path:
+        oracle = np.load(table)
+        for leg in range(hexapod.N_LEGS):
+            dist = oracle[f"oracle/leg-{leg}"][order]
+            groups[f"leg-{leg} band"] = order[dist >= 0.9 * dist.max()]
+    model = hexapod.load_model()
+    data = mujoco.MjData(model)
+    gid = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
+    sides = [(0, 1), (1, 2), (3, 4), (4, 5)]   # neighbours along each side of the torso
+    parts = ("femur", "tibia", "foot")
+    pairs = [(gid(f"{p}{a}"), gid(f"{q}{b}")) for a, b in sides for p in parts for q in parts]
+    nstep = int(round(5.0 / model.opt.timestep))
+    fromto = np.zeros(6)
+
+    def smallest_gap(genotype):
+        ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), nstep))[0]
+        mujoco.mj_resetData(model, data)
+        gap = cap
+        for t in range(nstep):
+            data.ctrl[:] = ctrl[t]
+            mujoco.mj_step(model, data)
+            if t % 2 == 0:
+                for g1, g2 in pairs:
+                    gap = min(gap, mujoco.mj_geomDistance(model, data, g1, g2, cap, fromto))
+        return gap
+
+    for name, cells in groups.items():
+        gaps = np.array([smallest_gap(m["genotypes"][c]) for c in cells])
+        ranks = "" if "band" not in name else \
+            f"; prior ranks {sorted(prior_rank[int(c)] for c in cells)}"
+        print(f"{name}: {len(cells)} gaits, {np.sum(gaps < 0)} with touching legs, smallest gap "
+              f"{100 * gaps.min():.1f} cm, median {100 * np.median(gaps):.1f} cm{ranks}",
+              flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="study", required=True)
@@ -115,12 +169,14 @@ def main(argv=None) -> int:
     orc = sub.add_parser("oracle", help="is the damaged robot's best gait luck?")
     orc.add_argument("map", nargs="?", default=os.path.join(
         os.path.dirname(hexapod.__file__), "..", "data", "hexapod_map.npz"))
+    lg = sub.add_parser("legs", help="do neighbouring legs ever touch?")
+    lg.add_argument("map", nargs="?", default=orc.get_default("map"))
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
-    if a.study == "oracle":
+    if a.study in ("oracle", "legs"):
         if not os.path.exists(a.map):
             ap.error(f"no map at {a.map}")
-        oracle_robustness(a.map)
+        (oracle_robustness if a.study == "oracle" else leg_gaps)(a.map)
         return 0
     try:
         pairs = [tuple(float(v) for v in p.split(":")) for p in a.pairs]
