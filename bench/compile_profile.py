@@ -11,19 +11,19 @@ Each process (each pytest-xdist worker) writes one JSON file to ``DIR``:
 
 Measured on the 2-core CI machine (2026-12-21, jax 0.10.2, cold cache, two workers, every
 test file but the notebooks and the x64 re-run, whose work runs in other processes): of
-2,962 s of test time, 1,883 s were XLA's compilation, 254 s tracing and 159 s lowering
-(78 % in all). A second profiled run counted 3,922 compilations, of which the 205 that took 1 s or more made
-1,763 s; only 68 s went to programs compiled a second time (same cache key). The suite is
-bound by the number and size of its distinct programs, not by repeats. The largest (the
-32-key Black-DROPS program of tests/test_blackdrops.py) takes 31 s to compile alone and
+2,962 s of test time, 1,883 s were XLA's compilation, 254 s tracing and 159 s lowering (78 %
+in all). A second profiled run counted 3,922 compilations, of which the 205 that took 1 s or
+more made 1,763 s; only 68 s went to programs compiled a second time (same cache key). The
+suite is bound by the number and size of its distinct programs, not by repeats. The largest
+(the 32-key Black-DROPS program of tests/test_blackdrops.py) takes 31 s to compile alone and
 60-90 s beside the other worker; in one of 62 s (XLA's own log, ``TF_CPP_VMODULE=
 hlo_pass_pipeline=1,cpu_compiler=1``) the HLO passes took 6 s, emitting its 429 kernels 8 s
 and LLVM compiling them 54 s. On a sample of 5 slow tests (one process, 140-151 s in two
-baseline runs, so about +-5 % noise), XLA flags that trade code quality for compile time did not help:
---xla_backend_optimization_level=1 153 s, --xla_llvm_disable_expensive_passes 168 s,
---xla_cpu_parallel_codegen_split_count=1 140 s; --xla_cpu_use_fusion_emitters=false 129 s
-(its compilation 47 s against 60 s), too little to set a flag that XLA may drop (an unknown
-flag aborts the process).
+baseline runs, so about +-5 % noise), XLA flags that trade code quality for compile time did
+not help: --xla_backend_optimization_level=1 153 s, --xla_llvm_disable_expensive_passes
+168 s, --xla_cpu_parallel_codegen_split_count=1 140 s; --xla_cpu_use_fusion_emitters=false
+129 s (its compilation 47 s against 60 s), too little to set a flag that XLA may drop (an
+unknown flag aborts the process).
 """
 
 from __future__ import annotations
