@@ -127,18 +127,20 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
         for leg in range(hexapod.N_LEGS):
             dist = oracle[f"oracle/leg-{leg}"][order]
             groups[f"leg-{leg} band"] = order[dist >= 0.9 * dist.max()]
-    model = hexapod.load_model()
+    spec = hexapod.rollout_spec()          # the model and start state of every evaluation
+    model, (qpos0, qvel0) = spec.model, spec.initial_state()
     data = mujoco.MjData(model)
     gid = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
     sides = [(0, 1), (1, 2), (3, 4), (4, 5)]   # neighbours along each side of the torso
     parts = ("femur", "tibia", "foot")
     pairs = [(gid(f"{p}{a}"), gid(f"{q}{b}")) for a, b in sides for p in parts for q in parts]
-    nstep = int(round(5.0 / model.opt.timestep))
+    nstep = spec.nstep
     fromto = np.zeros(6)
 
     def smallest_gap(genotype):
         ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), nstep))[0]
         mujoco.mj_resetData(model, data)
+        data.qpos[:], data.qvel[:] = qpos0, qvel0
         gap = cap
         for t in range(nstep):
             data.ctrl[:] = ctrl[t]
@@ -146,10 +148,13 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
             if t % 2 == 0:
                 for g1, g2 in pairs:
                     gap = min(gap, mujoco.mj_geomDistance(model, data, g1, g2, cap, fromto))
-        return gap
+        return gap, data.qpos[0] - qpos0[0]
 
     for name, cells in groups.items():
-        gaps = np.array([smallest_gap(m["genotypes"][c]) for c in cells])
+        gaps, forward = np.array([smallest_gap(m["genotypes"][c]) for c in cells]).T
+        if name.endswith("best"):   # the replay is the map's evaluation: same 5-s distance
+            print(f"replay vs the map's distance: largest difference "
+                  f"{100 * np.max(np.abs(forward - m['fitness'][cells])):.2f} cm")
         ranks = "" if "band" not in name else \
             f"; prior ranks {sorted(prior_rank[int(c)] for c in cells)}"
         print(f"{name}: {len(cells)} gaits, {np.sum(gaps < 0)} with touching legs, smallest gap "
