@@ -83,11 +83,17 @@ _RECORDER = _Recorder()
 
 
 def pytest_configure(config):
-    if not os.environ.get("JAXMDRL_COMPILE_PROFILE"):
-        import pytest
+    import jax
+    import pytest
 
+    if not os.environ.get("JAXMDRL_COMPILE_PROFILE"):
         raise pytest.UsageError("compile_profile: set JAXMDRL_COMPILE_PROFILE=DIR, the folder "
                                 "for its JSON files")
+    # compilations are seen on the persistent cache's miss path: with the cache off they
+    # would all go unrecorded (the suite's conftest turns it on unless JAXMDRL_JAX_CACHE=off)
+    if not jax.config.jax_compilation_cache_dir:
+        raise pytest.UsageError("compile_profile: the persistent compilation cache is off; "
+                                "unset JAXMDRL_JAX_CACHE=off (a fresh folder keeps it cold)")
     _RECORDER.install()
 
 
@@ -99,13 +105,14 @@ def pytest_sessionfinish(session):
     _RECORDER.dump(os.environ["JAXMDRL_COMPILE_PROFILE"])
 
 
-def report(folder: str, top: int = 20) -> dict:
-    """Print per-file sums, the slowest tests and the repeats; return the totals."""
+def report(folder: str, top: int = 20) -> None:
+    """Print per-file sums, the tests with the most compilation and the repeats."""
     files = sorted(glob.glob(os.path.join(folder, "compile_*.json")))
     if not files:
         raise SystemExit(f"no compile_*.json in {folder!r}: run the suite with the plugin "
                          "first (see this file's docstring)")
     per_test = collections.defaultdict(lambda: collections.defaultdict(float))
+    per_file = collections.defaultdict(lambda: collections.defaultdict(float))
     compiles = []
     for path in files:
         with open(path) as f:
@@ -113,11 +120,8 @@ def report(folder: str, top: int = 20) -> dict:
         for test, sums in data["tests"].items():
             for k, v in sums.items():
                 per_test[test][k] += v
+                per_file[test.split("::")[0]][k] += v
         compiles += data["compiles"]
-    per_file = collections.defaultdict(lambda: collections.defaultdict(float))
-    for test, sums in per_test.items():
-        for k, v in sums.items():
-            per_file[test.split("::")[0]][k] += v
     cols = ("compile", "lower", "trace", "saved")
     print(f"{'file':44s}" + "".join(f"{c:>10s}" for c in cols))
     for name, sums in sorted(per_file.items(), key=lambda kv: -kv[1]["compile"]):
@@ -135,7 +139,6 @@ def report(folder: str, top: int = 20) -> dict:
     print(f"\n{len(compiles)} compilations, {sum(s for *_, s in compiles):.1f} s; {len(slow)} of "
           f"them 1 s or more ({sum(slow):.1f} s); programs compiled again (same key): "
           f"{sum(len(s) - 1 for s in seen.values())}, {repeats:.1f} s")
-    return dict(total, compilations=len(compiles), repeat_s=repeats)
 
 
 def main(argv=None) -> int:

@@ -80,13 +80,19 @@ def sensitivity(kp: float, kv: float) -> str:
             f"{100 * np.median(np.abs(f1[top] - f0[top])):.2f} cm")
 
 
+def _oracle_table(map_path: str):
+    """The map's oracle table (``X_map.npz`` -> ``X_oracle.npz``, as the shipped map has), or
+    None."""
+    table = map_path.replace("_map.npz", "_oracle.npz")
+    return np.load(table) if os.path.exists(table) and table != map_path else None
+
+
 def oracle_robustness(map_path: str, top: int = 30) -> None:
     import jax.numpy as jnp
 
     m = np.load(map_path)
     filled = np.flatnonzero(np.isfinite(m["fitness"]))
-    table = map_path.replace("_map.npz", "_oracle.npz")
-    oracle = np.load(table) if os.path.exists(table) and table != map_path else None
+    oracle = _oracle_table(map_path)
     for leg in range(hexapod.N_LEGS):
         name = f"leg-{leg}"
         if oracle is not None:
@@ -121,9 +127,8 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
     groups = {f"{top} best": order[:top],
               f"{top} random": np.random.default_rng(0).choice(order, min(top, order.size),
                                                              replace=False)}
-    table = map_path.replace("_map.npz", "_oracle.npz")
-    if os.path.exists(table) and table != map_path:
-        oracle = np.load(table)
+    oracle = _oracle_table(map_path)
+    if oracle is not None:
         for leg in range(hexapod.N_LEGS):
             dist = oracle[f"oracle/leg-{leg}"][order]
             groups[f"leg-{leg} band"] = order[dist >= 0.9 * dist.max()]
