@@ -24,6 +24,18 @@ not help: --xla_backend_optimization_level=1 153 s, --xla_llvm_disable_expensive
 168 s, --xla_cpu_parallel_codegen_split_count=1 140 s; --xla_cpu_use_fusion_emitters=false
 129 s (its compilation 47 s against 60 s), too little to set a flag that XLA may drop (an
 unknown flag aborts the process).
+
+JAX's own switches (2026-12-21, same machine, no persistent cache, test_blackdrops.py,
+test_bo.py and test_cmaes.py on two workers; summed test time, then wall time):
+- default: 1,191 s, 672 s;
+- ``JAX_OPTIMIZATION_LEVEL=O1``: 1,232 s, 693 s (the 32-key Black-DROPS program alone
+  compiles in 24.7 s against 29.0 s, runs in the same 3 s, same returns);
+- ``JAX_DISABLE_MOST_OPTIMIZATIONS=1`` (LLVM O0 and no expensive passes): 1,199 s, 880 s.
+  That program compiles in 7.8 s instead of 29.0 s but runs in 8.8 s instead of 3.3 s;
+  Black-DROPS and CMA-ES files get faster (528 -> 329 s, 357 -> 260 s), the BO file, bound by
+  running, twice as slow (306 -> 610 s). Its float32 results differ too: IPOP-CMA-ES on
+  Rastrigin took other paths and failed the 1.5x-of-pycma check.
+Neither is worth setting: the suite's time is the size of what it compiles and runs.
 """
 
 from __future__ import annotations
