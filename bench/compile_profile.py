@@ -121,7 +121,7 @@ def report(folder: str, top: int = 20) -> None:
     """Print per-file sums, the tests with the most compilation and the repeats."""
     files = sorted(glob.glob(os.path.join(folder, "compile_*.json")))
     if not files:
-        raise SystemExit(f"no compile_*.json in {folder!r}: run the suite with the plugin "
+        raise ValueError(f"no compile_*.json in {folder!r}: run the suite with the plugin "
                          "first (see this file's docstring)")
     per_test = collections.defaultdict(lambda: collections.defaultdict(float))
     per_file = collections.defaultdict(lambda: collections.defaultdict(float))
@@ -129,6 +129,9 @@ def report(folder: str, top: int = 20) -> None:
     for path in files:
         with open(path) as f:
             data = json.load(f)
+        if not isinstance(data, dict) or not {"tests", "compiles"} <= data.keys():
+            raise ValueError(f"{path!r} was not written by this plugin (no 'tests' and "
+                             "'compiles'): profile into an empty folder")
         for test, sums in data["tests"].items():
             for k, v in sums.items():
                 per_test[test][k] += v
@@ -160,7 +163,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not os.path.isdir(a.folder):
         ap.error(f"no folder {a.folder!r}")
-    report(a.folder, a.top)
+    try:
+        report(a.folder, a.top)
+    except ValueError as e:   # one line, exit 2
+        ap.error(str(e))
     return 0
 
 
