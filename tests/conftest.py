@@ -16,13 +16,6 @@
   suspected for the one flaky test, tests/test_x64_subset.py, whose cause, found that
   morning, was jit's in-memory cache confusing pytree classes with the same fields (see
   ``jaxmdrl.utils.dataclass``).
-- ``jax_threefry_partitionable=False``: JAX's classic counter layout for threefry (its
-  default until jax 0.5; the same generator, other bits). XLA:CPU compiles vmapped programs
-  that draw random numbers in about half the time with it (2-core CI machine, jax 0.10.2,
-  compile only: IPOP-CMA-ES on Rastrigin, 5 seeds, 28.1 -> 15.2 s; the 32-key, 4-start
-  Black-DROPS program of tests/test_blackdrops.py 38.1 -> 18.7 s; BO on Hartmann-6 14.3 ->
-  11.9 s; run times unchanged), and most of the suite's time is compiling. The x64 re-run
-  (tests/test_x64_subset.py) keeps JAX's default, so the default layout is tested too.
 - ``JAXMDRL_X64_SUBSET=1`` (set by tests/test_x64_subset.py) runs only tests marked
   ``x64``, under ``JAX_ENABLE_X64=1``.
 - One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook
@@ -34,9 +27,6 @@ import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAXMDRL_SMALL", "1")
-# read by jax at import, inherited by worker processes, notebook kernels and commands run by
-# the tests (the x64 re-run sets "1")
-os.environ.setdefault("JAX_THREEFRY_PARTITIONABLE", "0")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
@@ -80,8 +70,6 @@ if _CACHE != "off":  # "off": no persistent cache (the x64 re-run, tests/test_x6
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update("jax_debug_key_reuse", True)
-jax.config.update("jax_threefry_partitionable",  # in case jax was imported before this file
-                  os.environ["JAX_THREEFRY_PARTITIONABLE"].lower() in ("1", "true"))
 
 from jaxmdrl.utils import quiet_import_mjx  # noqa: E402
 

@@ -23,9 +23,7 @@ import pytest
 
 @pytest.mark.skipif(os.environ.get("JAXMDRL_X64_SUBSET") == "1", reason="already the x64 run")
 def test_x64_subset_passes():
-    # JAX's default threefry layout here (the main run uses the classic one, tests/conftest.py)
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAXMDRL_X64_SUBSET="1", JAXMDRL_JAX_CACHE="off",
-               JAX_THREEFRY_PARTITIONABLE="1")
+    env = dict(os.environ, JAX_ENABLE_X64="1", JAXMDRL_X64_SUBSET="1", JAXMDRL_JAX_CACHE="off")
     here = os.path.dirname(__file__)
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-x", "-n", "0", "-p", "no:cacheprovider", here],
