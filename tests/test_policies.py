@@ -69,6 +69,21 @@ def test_all_policies_bounded_for_extreme_params_and_inputs():
         make_policy("cnn", 5)
 
 
+def test_rbf_policy_finite_for_log_lengthscales_beyond_float32_exp_range():
+    """log ell = -100 gives exp = 0 in float32 and C / ell = inf (NaN actions before the
+    clip; JAX's classic threefry layout drew such values in the test above); log ell
+    beyond +/- 30 acts as +/- 30."""
+    pol = RBFPolicy(input_dim=3, action_dim=1, num_basis=4, max_u=(2.0,))
+    base = 0.5 * jax.random.normal(jax.random.key(5), (pol.num_params,))
+    x = 3.0 * jax.random.normal(jax.random.key(6), (16, 3))
+    ell_at = slice(pol.num_params - 3, pol.num_params)  # log_ell [A = 1, I = 3] comes last
+    for far, edge in ((-100.0, -30.0), (100.0, 30.0), (-1e30, -30.0)):
+        u_far = pol.apply(base.at[ell_at].set(jnp.array([far, 0.0, 0.0])), x)
+        u_edge = pol.apply(base.at[ell_at].set(jnp.array([edge, 0.0, 0.0])), x)
+        assert bool(jnp.all(jnp.isfinite(u_far))) and float(jnp.max(jnp.abs(u_far))) <= 2.0
+        np.testing.assert_array_equal(u_far, u_edge)
+
+
 def test_linear_policy_and_gsat_by_hand():
     pol = LinearPolicy(input_dim=2, action_dim=1, max_u=(2.0,), input_limits=(2.0, 4.0))
     params = jnp.array([1.0, -0.5, 0.25])  # W = (1, -0.5), b = 0.25

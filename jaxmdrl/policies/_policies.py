@@ -103,11 +103,13 @@ class RBFPolicy(_PolicyBase):
     Flat layout: pseudo-inputs ``C [K, I]``, pseudo-targets ``Y [K, A]``, log
     length-scales ``log_ell [A, I]``; ``D = K I + K A + A I``. Per action dimension
     ``a_j(x) = k_j(x, C) (K_j + noise I)^-1 Y[:, j]`` with
-    ``k_j(x, c) = exp(-0.5 |(x - c) / ell_j|^2)``.
+    ``k_j(x, c) = exp(-0.5 |(x - c) / ell_j|^2)``. Log length-scales are clipped to
+    ``+/- LOG_ELL_LIMIT`` (30), so that no parameter vector gives a NaN action.
     """
 
     num_basis: int = static_field(default=10)
     noise: float = static_field(default=1e-4)
+    LOG_ELL_LIMIT = 30.0  # |log ell| beyond it acts as the limit: ell in [1e-13, 1e13]
 
     @property
     def num_params(self) -> int:
@@ -125,7 +127,9 @@ class RBFPolicy(_PolicyBase):
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         p = self.unflatten(params)
         z = self._scaled(x)
-        ell = jnp.exp(p["log_ell"])  # [A, I]
+        # log length-scales held to +/- LOG_ELL_LIMIT: beyond about -87 a float32 exp is 0
+        # and C / ell is inf - inf = NaN (an optimiser without bounds can get there)
+        ell = jnp.exp(jnp.clip(p["log_ell"], -self.LOG_ELL_LIMIT, self.LOG_ELL_LIMIT))  # [A, I]
 
         def one_action(ell_j, y_j):
             c = p["C"] / ell_j
