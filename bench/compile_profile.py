@@ -36,6 +36,19 @@ test_bo.py and test_cmaes.py on two workers; summed test time, then wall time):
   running, twice as slow (306 -> 610 s). Its float32 results differ too: IPOP-CMA-ES on
   Rastrigin took other paths and failed the 1.5x-of-pycma check.
 Neither is worth setting: the suite's time is the size of what it compiles and runs.
+
+JAX's classic threefry layout (``JAX_THREEFRY_PARTITIONABLE=0``, the default before jax 0.5;
+2026-12-21, same machine, compile alone, one process): IPOP-CMA-ES on Rastrigin (the
+test_cmaes program, 5 seeds) 28.1 -> 15.2 s, the 32-key 4-start Black-DROPS program 38.1 ->
+18.7 s, CMA-ES on the sphere 4.0 -> 2.6 s, BO on Hartmann-6 14.3 -> 11.9 s, with the same run
+times (under ``unsafe_rbg`` keys the Black-DROPS policy search compiles faster still, 27.3 ->
+10.6 s, but its draws change under vmap). A fresh-clone CI run with the layout set for the
+whole suite took 1,651 s (against 1,815-2,079 s) and 7 of 229 tests failed: their assertions
+hold for the draws of the default layout and not for these (a random gait's duty factor, the
+first episode's reward, 3 instead of 4 of 8 random gaits within 1 cm, a p-value of 0.055, a
+float32 difference of 2.6e-6 at atol 1e-6, IT&E on leg 2), and one found a real bug (NaN
+actions of the RBF policy for log length-scales below -87, since mended). The suite keeps
+JAX's default; the README tells CPU users of the switch.
 """
 
 from __future__ import annotations
