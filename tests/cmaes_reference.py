@@ -32,24 +32,11 @@ NP_FUNCS = {"sphere": np_sphere, "ellipsoid": np_ellipsoid, "rosenbrock": np_ros
 
 
 def jax_funcs():
-    import jax.numpy as jnp
+    """The JAX batch versions: the library's own test functions."""
+    from jaxmdrl import cmaes
 
-    def sphere(X):
-        return jnp.sum(X ** 2, axis=-1)
-
-    def ellipsoid(X):
-        D = X.shape[-1]
-        return jnp.sum(1e6 ** (jnp.arange(D) / (D - 1)) * X ** 2, axis=-1)
-
-    def rosenbrock(X):
-        return jnp.sum(100.0 * (X[..., 1:] - X[..., :-1] ** 2) ** 2 + (1.0 - X[..., :-1]) ** 2, axis=-1)
-
-    def rastrigin(X):
-        D = X.shape[-1]
-        return 10.0 * D + jnp.sum(X ** 2 - 10.0 * jnp.cos(2.0 * jnp.pi * X), axis=-1)
-
-    return {"sphere": sphere, "ellipsoid": ellipsoid, "rosenbrock": rosenbrock,
-            "rastrigin": rastrigin}
+    return {"sphere": cmaes.sphere, "ellipsoid": cmaes.ellipsoid,
+            "rosenbrock": cmaes.rosenbrock, "rastrigin": cmaes.rastrigin}
 
 
 # Start points and step sizes of the side-by-side runs (same for every library).

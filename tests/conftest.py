@@ -76,12 +76,58 @@ from jaxmdrl.utils import quiet_import_mjx  # noqa: E402
 quiet_import_mjx()
 
 
+# Seconds each unit of work (a test file; each notebook on its own) took on the 2-core CI
+# machine, cold cache, two workers (2026-12-21). The workers take the longest units first
+# (longest-processing-time-first scheduling), so that no long file is left to run alone at
+# the end, and each notebook comes after the test file whose compiled programs it reuses
+# from the shared compilation cache. A unit missing here counts as 20 s.
+_COST_S = {
+    "test_bo.py": 358, "test_blackdrops.py": 314, "test_qd.py": 280,
+    "test_discrepancy_hexapod.py": 275, "test_cmaes.py": 252, "test_rte.py": 219,
+    "test_gp.py": 217, "test_discrepancy.py": 196, "test_x64_subset.py": 185,
+    "test_hexapod.py": 144, "test_ite.py": 129, "test_pgella.py": 84,
+    "test_replicates.py": 75, "test_rte_hexapod.py": 72, "test_cartpole_pendubot.py": 62,
+    "blackdrops.ipynb": 60, "cmaes.ipynb": 60, "qd.ipynb": 79, "gp_bo.ipynb": 64,
+    "rte.ipynb": 62, "discrepancy.ipynb": 39, "ite.ipynb": 39, "pgella.ipynb": 21,
+    "test_mcts.py": 38, "test_pytrees.py": 38, "test_policies.py": 34,
+}
+
+
+def work_unit(nodeid: str) -> str:
+    """What one worker runs as a whole: a test file (its module-level caches and fixtures
+    serve all its tests), except the notebooks, each of which is a kernel of its own."""
+    path = nodeid.split("::", 1)[0]
+    return nodeid if path.endswith("test_notebooks.py") else path
+
+
+def _cost(nodeid: str) -> float:
+    unit = work_unit(nodeid)
+    name = unit.rsplit("[", 1)[1].rstrip("]") if "[" in unit else os.path.basename(unit)
+    return _COST_S.get(name, 20.0)
+
+
 def pytest_collection_modifyitems(config, items):
     if os.environ.get("JAXMDRL_X64_SUBSET") == "1":
         keep = [it for it in items if it.get_closest_marker("x64")]
         deselected = [it for it in items if not it.get_closest_marker("x64")]
         config.hook.pytest_deselected(items=deselected)
         items[:] = keep
+    items.sort(key=lambda it: -_cost(it.nodeid))   # stable: a file keeps its own order
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """``--dist loadfile`` with each notebook a unit of its own (:func:`work_unit`), handed
+    out in collection order (``--no-loadscope-reorder`` in pyproject.toml)."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class _Scheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return work_unit(nodeid)
+
+    return _Scheduling(config, log)
 
 
 @pytest.fixture

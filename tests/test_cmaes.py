@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cmaes_reference import SIGMA0, jax_funcs, pycma_evals, x0_for
+from cmaes_reference import NP_FUNCS, SIGMA0, jax_funcs, pycma_evals, x0_for
 from jaxmdrl import cmaes
 from jaxmdrl.utils import UsageError
 
@@ -95,6 +95,18 @@ def tutorial_generation(m, sigma, C, p_s, p_c, g, X, f, lam, active=True):
     C_new = ((1 + c1 * dh - c1 - cmu * w.sum()) * C + c1 * np.outer(p_c_new, p_c_new)
              + cmu * sum(w_o[i] * np.outer(y[i], y[i]) for i in range(lam)))  # (47)
     return m_new, sigma_new, C_new, p_s_new, p_c_new
+
+
+def test_test_functions_match_their_numpy_formulas():
+    """cmaes.sphere / ellipsoid / rosenbrock / rastrigin on a batch [P, D] equal the float64
+    NumPy formulas row by row, and each is 0 at its optimum."""
+    X = np.random.default_rng(0).uniform(-3, 3, (7, 10))
+    for name, fun in FUNCS.items():
+        got = np.asarray(jax.jit(fun)(jnp.asarray(X, jnp.float32)))
+        want = np.array([NP_FUNCS[name](x) for x in X])
+        np.testing.assert_allclose(got, want, rtol=2e-6, err_msg=name)
+        opt = jnp.ones((1, 10)) if name == "rosenbrock" else jnp.zeros((1, 10))
+        assert float(fun(opt)[0]) == 0.0, name
 
 
 @pytest.mark.parametrize("active", [pytest.param(True, marks=pytest.mark.x64), False])

@@ -145,7 +145,7 @@ def small_run(repertoire):
     traces = []
 
     @jax.jit
-    def go(key, methods):
+    def experiment(key, methods):   # the run of notebooks/rte.ipynb at CI size
         traces.append(1)
         key_goals, key_run = jax.random.split(key)
         goals = jax.vmap(lambda k: rte.sample_goals(k, world, jnp.zeros(2), cfg.num_goals))(
@@ -155,8 +155,8 @@ def small_run(repertoire):
             lambda k, g: rte.run(k, world, rep, execute, cfg, m, goals=g))(ks, goals))(
                 methods, keys)
 
-    states = go(jax.random.key(3), jnp.arange(3))
-    return rep, world, execute, cfg, states, go, traces
+    states = experiment(jax.random.key(3), jnp.arange(3))
+    return rep, world, execute, cfg, states, experiment, traces
 
 
 def test_repertoire_covers_the_reachable_outcomes(repertoire):
@@ -177,7 +177,7 @@ def test_repertoire_covers_the_reachable_outcomes(repertoire):
 
 
 def test_rte_learns_the_damage_and_beats_no_learning(small_run):
-    rep, world, execute, cfg, states, go, traces = small_run
+    rep, world, execute, cfg, states, experiment, traces = small_run
     rte_s, none_s, greedy_s = (jax.tree.map(lambda x: x[m], states) for m in range(3))
     # Same goals for every method (paired comparison).
     np.testing.assert_array_equal(np.asarray(rte_s.goals), np.asarray(none_s.goals))
@@ -205,9 +205,9 @@ def test_rte_learns_the_damage_and_beats_no_learning(small_run):
 
 def test_whole_run_compiles_once(small_run):
     """New replicate keys and method codes: the jitted 3 x B run is not traced again."""
-    rep, world, execute, cfg, states, go, traces = small_run
-    go(jax.random.key(9), jnp.array([2, 0, 1]))
-    assert len(traces) == 1 and go._cache_size() == 1
+    rep, world, execute, cfg, states, experiment, traces = small_run
+    experiment(jax.random.key(9), jnp.array([2, 0, 1]))
+    assert len(traces) == 1 and experiment._cache_size() == 1
 
 
 def test_planner_avoids_collisions_and_reaches_an_adjacent_goal(repertoire):

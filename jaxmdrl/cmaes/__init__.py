@@ -8,7 +8,9 @@ rank-one + rank-mu update) with
 - ``minimize(f, x0, sigma0, key, ...)``: a whole run, IPOP/BIPOP restarts included, in
   one ``lax.while_loop`` (jit once; ``jax.vmap`` over keys for replicates);
 - box bounds by a smooth transformation (``to_bounds``), elitism (best-ever
-  re-injection), UH-CMA-ES uncertainty handling (Hansen et al., IEEE TEC 2009).
+  re-injection), UH-CMA-ES uncertainty handling (Hansen et al., IEEE TEC 2009);
+- the standard test functions ``sphere``, ``ellipsoid``, ``rosenbrock``, ``rastrigin``
+  (batch form ``[P, D] -> [P]``).
 
 Example::
 
@@ -33,6 +35,7 @@ from jaxmdrl.cmaes._core import (
     tell,
     to_bounds,
 )
+from jaxmdrl.cmaes._functions import ellipsoid, rastrigin, rosenbrock, sphere
 from jaxmdrl.cmaes._run import CMAESResult, minimize, restart, strategy_params
 
 __all__ = [
@@ -42,10 +45,14 @@ __all__ = [
     "STOP_NAMES",
     "ask",
     "default_popsize",
+    "ellipsoid",
     "init",
     "minimize",
     "rank_change",
+    "rastrigin",
     "restart",
+    "rosenbrock",
+    "sphere",
     "stop_names",
     "strategy_params",
     "tell",
