@@ -38,7 +38,13 @@ Two cases, same hidden effect (knee-0 servo gain x 0.5), same excitation:
      and velocities) make it worse: at 33 Hz the servo (pole at kv/armature ~ 200 /s)
      and the contacts are not smooth over a few samples;
    - subtracting the spread of an ensemble of replays from re-noised start states
-     over-subtracts (the members start off the contact-consistent states the robot is in).
+     over-subtracts (the members start off the contact-consistent states the robot is in);
+   - the robot on a stand (torso fixed 0.5 m up, no free joint, no contacts; 2026-12-21):
+     the replay is smooth, but unloaded legs barely show the weak servo (kv / kp, the
+     servo's time constant, does not change with the gain; only the small gravity offset
+     does). Same data size and noise: gap 0.018, oracle 0.012 (34 % shrink) at H = 10 and
+     half the command range; 0.010 and 0.005 (51 %) at H = 30 and the full range; the
+     workflow says "no_discrepancy" both times.
 
    What the workflow can show instead, with the noise stated (``sensor_noise``): the effect
    is named with its target, its value is within 20 %, the verdict is "explained" because
