@@ -7,7 +7,8 @@
   test (or by an earlier run) be reused instead of shrinking what the tests check.
 - The suite runs on every core (pytest-xdist, ``-n auto`` in pyproject.toml, whole files
   per worker so module-level caches are shared by a file's tests; measured on the 2-core
-  CI machine: a cold run 1,283 s -> 909 s). The workers and the notebook kernels share one
+  CI machine: a cold run 1,283 s -> 909 s). Each notebook is a unit of its own, and the
+  longest units go first (``_COST_S`` below). The workers and the notebook kernels share one
   compilation cache, with JAX's file lock (its LRU mode, which needs ``filelock``), so a
   program one of them compiled is not compiled again by another: the pgella notebook runs
   the very experiment of tests/test_pgella.py (measured alone: the test 45 s cold, then
@@ -77,19 +78,20 @@ quiet_import_mjx()
 
 
 # Seconds each unit of work (a test file; each notebook on its own) took on the 2-core CI
-# machine, cold cache, two workers (2026-12-21). The workers take the longest units first
+# machine, cold cache, two workers (2026-12-21; the notebooks that reuse their test's
+# programs measured alone after it). The workers take the longest units first
 # (longest-processing-time-first scheduling), so that no long file is left to run alone at
 # the end, and each notebook comes after the test file whose compiled programs it reuses
 # from the shared compilation cache. A unit missing here counts as 20 s.
 _COST_S = {
     "test_bo.py": 358, "test_blackdrops.py": 314, "test_qd.py": 280,
     "test_discrepancy_hexapod.py": 275, "test_cmaes.py": 252, "test_rte.py": 219,
-    "test_gp.py": 217, "test_discrepancy.py": 196, "test_x64_subset.py": 185,
+    "test_gp.py": 217, "test_x64_subset.py": 200, "test_discrepancy.py": 196,
     "test_hexapod.py": 144, "test_ite.py": 129, "test_pgella.py": 84,
-    "test_replicates.py": 75, "test_rte_hexapod.py": 72, "test_cartpole_pendubot.py": 62,
-    "blackdrops.ipynb": 60, "cmaes.ipynb": 60, "qd.ipynb": 79, "gp_bo.ipynb": 64,
-    "rte.ipynb": 62, "discrepancy.ipynb": 39, "ite.ipynb": 39, "pgella.ipynb": 21,
-    "test_mcts.py": 38, "test_pytrees.py": 38, "test_policies.py": 34,
+    "test_replicates.py": 75, "test_rte_hexapod.py": 72, "qd.ipynb": 65, "gp_bo.ipynb": 64,
+    "test_cartpole_pendubot.py": 62, "rte.ipynb": 40, "ite.ipynb": 39, "test_mcts.py": 38,
+    "test_pytrees.py": 38, "blackdrops.ipynb": 35, "test_policies.py": 34, "cmaes.ipynb": 31,
+    "discrepancy.ipynb": 25, "pgella.ipynb": 21,
 }
 
 
