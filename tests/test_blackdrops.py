@@ -149,6 +149,7 @@ def test_model_identification_and_gpmi_recover_pendubot_parameters():
 
 def test_short_learning_run_beats_random_episode():
     task = CartPole(backend="analytic")
+    # notebooks/blackdrops.ipynb runs this very program at CI size: change both together
     cfg = bd.BlackDropsConfig(task=task, episodes=2, max_evals=1000).validate()
     run = jax.jit(jax.vmap(lambda k: bd.run(k, cfg)))
     state, rec = run(jax.random.split(jax.random.key(6), 2))

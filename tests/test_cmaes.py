@@ -176,6 +176,8 @@ def test_bounded_optimum_on_the_boundary():
 
 @functools.lru_cache(maxsize=None)
 def _ours_runner(name, D, restarts="none"):
+    # notebooks/cmaes.ipynb runs the IPOP program of this runner, code for code, so that the
+    # suite compiles it once (the shared cache): change both together
     fun = FUNCS[name]
     kw = dict(restarts="ipop", max_restarts=6, restart_low=-4.0, restart_high=4.0) \
         if restarts == "ipop" else {}

@@ -23,7 +23,9 @@ from jaxmdrl.utils import UsageError
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets")
 CARTPOLE = os.path.join(ASSETS, "cartpole.xml")
 PENDUBOT = os.path.join(ASSETS, "pendubot.xml")
-# one config for all tests (one compile per model); fewer segments than the default
+# one config for all tests (one compile per model); fewer segments than the default.
+# notebooks/discrepancy.ipynb uses it and _analyse's N, T, dt at CI size, to reuse the
+# compiled replays: change both together
 CFG = dc.DiscrepancyConfig(max_train_segments=256, max_held_segments=128)
 _CACHE: dict = {}
 

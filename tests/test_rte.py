@@ -145,7 +145,7 @@ def small_run(repertoire):
     traces = []
 
     @jax.jit
-    def experiment(key, methods):   # the run of notebooks/rte.ipynb at CI size
+    def experiment(key, methods):   # notebooks/rte.ipynb's, code for code: change both
         traces.append(1)
         key_goals, key_run = jax.random.split(key)
         goals = jax.vmap(lambda k: rte.sample_goals(k, world, jnp.zeros(2), cfg.num_goals))(

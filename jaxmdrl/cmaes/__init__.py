@@ -17,8 +17,7 @@ Example::
     import jax, jax.numpy as jnp
     from jaxmdrl import cmaes
 
-    sphere = lambda X: jnp.sum(X ** 2, axis=-1)          # [P, D] -> [P]
-    res = jax.jit(lambda k: cmaes.minimize(sphere, jnp.ones(10), 0.5, k,
+    res = jax.jit(lambda k: cmaes.minimize(cmaes.sphere, jnp.ones(10), 0.5, k,
                                            ftarget=1e-8))(jax.random.key(0))
     res.best_f, res.evals
 """
