@@ -22,6 +22,15 @@
 - One BLAS thread (NumPy, scikit-learn, pycma; inherited by worker processes and notebook
   kernels): on a 2-core machine that XLA already keeps busy, OpenBLAS's threads spin-wait
   on each other's small products (measured: a scikit-learn GP fit 2.7 s -> 0.08 s).
+- Each worker is pinned to its own cores (``os.sched_setaffinity``, before JAX starts; XLA
+  sizes its thread pool from the affinity), and what it starts (notebook kernels, the x64
+  re-run, test_parallel's subprocesses) inherits the pin. Measured on the 2-core CI
+  machine, 2026-12-21, cold cache, two workers: test_bo.py and test_cmaes.py 243 s
+  unpinned, 194 and 232 s pinned; the whole suite 1,330 s -> 1,229 s (its tests' summed
+  time 2,628 -> 2,416 s). A one-thread pool without the pin (pinned while JAX starts,
+  then released) took 244 s, and ``--xla_cpu_multi_thread_eigen=false`` 221 s: what pays
+  is each process keeping its core, not the pool's size. ``JAXMDRL_PIN_WORKERS=0`` turns
+  it off.
 """
 
 import os
@@ -30,6 +39,25 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAXMDRL_SMALL", "1")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+
+def pin_worker_cpus() -> list[int] | None:
+    """Give this pytest-xdist worker its own share of the cores, before JAX starts (see the
+    module doc; ``JAXMDRL_PIN_WORKERS=0`` turns it off). Returns the share, or None."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if (os.environ.get("JAXMDRL_PIN_WORKERS", "1") == "0" or not worker.startswith("gw")
+            or count < 2 or not hasattr(os, "sched_setaffinity")):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < count:
+        return None
+    share = cpus[int(worker[2:]) % count::count]
+    os.sched_setaffinity(0, share)
+    return share
+
+
+_PINNED = pin_worker_cpus()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -91,7 +119,7 @@ _COST_S = {
     "test_replicates.py": 75, "test_rte_hexapod.py": 72, "qd.ipynb": 65, "gp_bo.ipynb": 64,
     "test_cartpole_pendubot.py": 62, "rte.ipynb": 40, "ite.ipynb": 39, "test_mcts.py": 38,
     "test_pytrees.py": 38, "blackdrops.ipynb": 35, "test_policies.py": 34, "cmaes.ipynb": 31,
-    "discrepancy.ipynb": 25, "pgella.ipynb": 21,
+    "discrepancy.ipynb": 25, "pgella.ipynb": 21, "test_parallel.py": 40,
 }
 
 

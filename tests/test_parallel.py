@@ -110,3 +110,38 @@ def test_request_cpu_devices_only_before_jax_starts():
     proc = subprocess.run([sys.executable, "-c", REQUEST], env=env, capture_output=True,
                           text=True, timeout=120)
     assert proc.stdout.split() == ["False", "2", "False", "2"], proc.stdout + proc.stderr[-2000:]
+
+
+def test_suite_workers_are_pinned_to_disjoint_cores():
+    """tests/conftest.py pins pytest-xdist worker gwI of N to cores I, I + N, ... of the
+    machine (before JAX starts), so the workers' shares are disjoint and cover every core;
+    one worker, a count above the cores, or JAXMDRL_PIN_WORKERS=0 leaves the affinity.
+    (The probe first widens its affinity to every core: this test itself runs pinned.)"""
+    import pytest
+
+    cpus = list(range(os.cpu_count() or 1))
+    if len(cpus) < 2:
+        pytest.skip("one core: nothing to share")
+    here = os.path.dirname(__file__)
+    probe = ("import os, sys; os.sched_setaffinity(0, %r); sys.path.insert(0, %r); "
+             "import conftest; print(sorted(os.sched_getaffinity(0)), conftest._PINNED)"
+             % (cpus, here))
+
+    def affinity(**env):
+        base = {k: v for k, v in os.environ.items()
+                if not k.startswith(("PYTEST_XDIST", "JAXMDRL_PIN"))}
+        out = subprocess.run([sys.executable, "-c", probe], env=dict(base, **env),
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return out.stdout.strip().splitlines()[-1]
+
+    n = 2
+    shares = [affinity(PYTEST_XDIST_WORKER=f"gw{i}", PYTEST_XDIST_WORKER_COUNT=str(n))
+              for i in range(n)]
+    assert shares == [f"{cpus[i::n]} {cpus[i::n]}" for i in range(n)]
+    untouched = f"{cpus} None"
+    assert affinity(PYTEST_XDIST_WORKER="gw0",
+                    PYTEST_XDIST_WORKER_COUNT=str(len(cpus) + 1)) == untouched
+    assert affinity(PYTEST_XDIST_WORKER="gw1", PYTEST_XDIST_WORKER_COUNT="2",
+                    JAXMDRL_PIN_WORKERS="0") == untouched
+    assert affinity(PYTEST_XDIST_WORKER="gw0", PYTEST_XDIST_WORKER_COUNT="1") == untouched
