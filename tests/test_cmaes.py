@@ -188,10 +188,30 @@ def _ours_runner(name, D, restarts="none"):
     return jax.jit(jax.vmap(one))
 
 
+# the plain runs of these share one program per dimension, the function's index traced:
+# each function would otherwise compile the same CMA-ES again (4-10 s a program)
+_SWITCHED = ("sphere", "ellipsoid", "rosenbrock")
+assert len({SIGMA0[n] for n in _SWITCHED}) == 1
+
+
+@functools.lru_cache(maxsize=None)
+def _switched_runner(D):
+    fns = [FUNCS[n] for n in _SWITCHED]
+
+    def one(key, x0, which):
+        return cmaes.minimize(lambda X: jax.lax.switch(which, fns, X), x0, SIGMA0[_SWITCHED[0]],
+                              key, ftarget=1e-8, max_evals=10 ** 6)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+
+
 def _ours_evals(name, D, restarts="none"):
     keys = jax.random.split(jax.random.key(D), SEEDS)
     x0 = jnp.asarray(np.stack([x0_for(name, D, s) for s in range(SEEDS)]), jnp.float32)
-    res = _ours_runner(name, D, restarts)(keys, x0)
+    if restarts == "none" and name in _SWITCHED:
+        res = _switched_runner(D)(keys, x0, jnp.int32(_SWITCHED.index(name)))
+    else:
+        res = _ours_runner(name, D, restarts)(keys, x0)
     reached = np.asarray(res.reached)
     evals = np.where(reached, np.asarray(res.evals), np.inf)
     return float(np.median(evals)), evals
