@@ -117,11 +117,7 @@ def test_suite_workers_are_pinned_to_disjoint_cores():
     machine (before JAX starts), so the workers' shares are disjoint and cover every core;
     one worker, a count above the cores, or JAXMDRL_PIN_WORKERS=0 leaves the affinity.
     (The probe first widens its affinity to every core: this test itself runs pinned.)"""
-    import pytest
-
     cpus = list(range(os.cpu_count() or 1))
-    if len(cpus) < 2:
-        pytest.skip("one core: nothing to share")
     here = os.path.dirname(__file__)
     probe = ("import os, sys; os.sched_setaffinity(0, %r); sys.path.insert(0, %r); "
              "import conftest; print(sorted(os.sched_getaffinity(0)), conftest._PINNED)"
@@ -136,10 +132,13 @@ def test_suite_workers_are_pinned_to_disjoint_cores():
         return out.stdout.strip().splitlines()[-1]
 
     n = 2
+    untouched = f"{cpus} None"
     shares = [affinity(PYTEST_XDIST_WORKER=f"gw{i}", PYTEST_XDIST_WORKER_COUNT=str(n))
               for i in range(n)]
-    assert shares == [f"{cpus[i::n]} {cpus[i::n]}" for i in range(n)]
-    untouched = f"{cpus} None"
+    if len(cpus) >= n:
+        assert shares == [f"{cpus[i::n]} {cpus[i::n]}" for i in range(n)]
+    else:  # one core: nothing to share, the affinity stays
+        assert shares == [untouched] * n
     assert affinity(PYTEST_XDIST_WORKER="gw0",
                     PYTEST_XDIST_WORKER_COUNT=str(len(cpus) + 1)) == untouched
     assert affinity(PYTEST_XDIST_WORKER="gw1", PYTEST_XDIST_WORKER_COUNT="2",
