@@ -54,6 +54,9 @@ def pin_worker_cpus() -> list[int] | None:
         return None
     share = cpus[int(worker[2:]) % count::count]
     os.sched_setaffinity(0, share)
+    # what this worker starts (the x64 re-run's pytest, notebook kernels) inherits its
+    # environment, worker name included: it keeps the share instead of splitting it again
+    os.environ["JAXMDRL_PIN_WORKERS"] = "0"
     return share
 
 
