@@ -28,10 +28,9 @@
   machine, 2026-12-21, cold cache, two workers: test_bo.py and test_cmaes.py 243 s
   unpinned, 194 and 232 s pinned, and later that day, on a slower machine, 354 s unpinned
   then 177 s pinned; the whole suite 1,330 s -> 1,229 s (its tests' summed time 2,628 ->
-  2,416 s). A one-thread pool without the pin (pinned while JAX starts,
-  then released) took 244 s, and ``--xla_cpu_multi_thread_eigen=false`` 221 s: what pays
-  is each process keeping its core, not the pool's size. ``JAXMDRL_PIN_WORKERS=0`` turns
-  it off.
+  2,416 s). A one-thread pool without the pin (pinned while JAX starts, then released)
+  took 244 s, and ``--xla_cpu_multi_thread_eigen=false`` 221 s: what pays is each process
+  keeping its core, not the pool's size. ``JAXMDRL_PIN_WORKERS=0`` turns it off.
 """
 
 import os

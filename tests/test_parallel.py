@@ -3,6 +3,7 @@
 Runs in a subprocess because XLA_FLAGS must be set before JAX starts.
 """
 
+import json
 import os
 import subprocess
 import sys
@@ -114,14 +115,18 @@ def test_request_cpu_devices_only_before_jax_starts():
 
 def test_suite_workers_are_pinned_to_disjoint_cores():
     """tests/conftest.py pins pytest-xdist worker gwI of N to cores I, I + N, ... of the
-    machine (before JAX starts), so the workers' shares are disjoint and cover every core;
-    one worker, a count above the cores, or JAXMDRL_PIN_WORKERS=0 leaves the affinity.
-    (The probe first widens its affinity to every core: this test itself runs pinned.)"""
-    cpus = list(range(os.cpu_count() or 1))
+    cores it may use (before JAX starts), so the workers' shares are disjoint and cover them
+    all; one worker, a count above the cores, or JAXMDRL_PIN_WORKERS=0 leaves the affinity.
+    (This test itself runs pinned: the probe first widens its affinity to every core it is
+    allowed, and the expectation is computed from what it got.)"""
     here = os.path.dirname(__file__)
-    probe = ("import os, sys; os.sched_setaffinity(0, %r); sys.path.insert(0, %r); "
-             "import conftest; print(sorted(os.sched_getaffinity(0)), conftest._PINNED)"
-             % (cpus, here))
+    probe = ("import json, os, sys\n"
+             "try:\n    os.sched_setaffinity(0, range(os.cpu_count()))\n"
+             "except OSError:\n    pass\n"
+             "before = sorted(os.sched_getaffinity(0)); sys.path.insert(0, %r)\n"
+             "import conftest\n"
+             "print(json.dumps([before, sorted(os.sched_getaffinity(0)), conftest._PINNED]))"
+             % here)
 
     def affinity(**env):
         base = {k: v for k, v in os.environ.items()
@@ -129,18 +134,18 @@ def test_suite_workers_are_pinned_to_disjoint_cores():
         out = subprocess.run([sys.executable, "-c", probe], env=dict(base, **env),
                              capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
-        return out.stdout.strip().splitlines()[-1]
+        return json.loads(out.stdout.strip().splitlines()[-1])
 
     n = 2
-    untouched = f"{cpus} None"
     shares = [affinity(PYTEST_XDIST_WORKER=f"gw{i}", PYTEST_XDIST_WORKER_COUNT=str(n))
               for i in range(n)]
+    cpus = shares[0][0]
     if len(cpus) >= n:
-        assert shares == [f"{cpus[i::n]} {cpus[i::n]}" for i in range(n)]
+        assert [(a, p) for _, a, p in shares] == [(cpus[i::n], cpus[i::n]) for i in range(n)]
     else:  # one core: nothing to share, the affinity stays
-        assert shares == [untouched] * n
-    assert affinity(PYTEST_XDIST_WORKER="gw0",
-                    PYTEST_XDIST_WORKER_COUNT=str(len(cpus) + 1)) == untouched
-    assert affinity(PYTEST_XDIST_WORKER="gw1", PYTEST_XDIST_WORKER_COUNT="2",
-                    JAXMDRL_PIN_WORKERS="0") == untouched
-    assert affinity(PYTEST_XDIST_WORKER="gw0", PYTEST_XDIST_WORKER_COUNT="1") == untouched
+        assert [(a, p) for _, a, p in shares] == [(cpus, None)] * n
+    for env in ({"PYTEST_XDIST_WORKER_COUNT": str(len(cpus) + 1)},
+                {"PYTEST_XDIST_WORKER_COUNT": "2", "JAXMDRL_PIN_WORKERS": "0"},
+                {"PYTEST_XDIST_WORKER_COUNT": "1"}):
+        before, after, pinned = affinity(PYTEST_XDIST_WORKER="gw1", **env)
+        assert (after, pinned) == (before, None), env
