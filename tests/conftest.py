@@ -31,6 +31,24 @@
   2,416 s). A one-thread pool without the pin (pinned while JAX starts, then released)
   took 244 s, and ``--xla_cpu_multi_thread_eigen=false`` 221 s: what pays is each process
   keeping its core, not the pool's size. ``JAXMDRL_PIN_WORKERS=0`` turns it off.
+- XLA's optimisations are mostly off (``jax_disable_most_optimizations``: LLVM at O0, no
+  expensive passes; the fixture ``xla_effort``) while a test file runs, unless the file is
+  marked ``xla_optimized``. Most tests run small instances of big programs, so the suite
+  is bound by XLA's compilation (1,830 s of 2,877 s in the test processes,
+  bench/compile_profile.py). Measured on the 2-core CI machine, 2026-12-21, every file but
+  test_bo.py in one process per core, cold cache, optimised vs O0: 2,544 s vs 2,614 s in
+  all, but per file test_rte.py 180 -> 87 s, test_blackdrops.py 267 -> 175 s, test_gp.py
+  199 -> 141 s, test_cmaes.py 321 -> 264 s, test_hexapod.py 126 -> 73 s, test_ite.py
+  124 -> 88 s, the x64 re-run 123 -> 86 s, the qd and gp_bo notebooks 62 -> 38 s and 57 ->
+  34 s; the files whose programs run long (MJX replays, BO loops) stay optimised: O0 made
+  test_discrepancy_hexapod.py 233 -> 593 s and test_bo.py 306 -> 610 s. Same programs,
+  same random draws; float results differ in the last bits. Two findings of that run:
+  the O0 build returned NaN for the Matérn likelihood of tests/test_gp.py while r2 went
+  through an optimisation barrier (mended in gp._kernels; the test now runs both builds),
+  and in test_rte_hexapod.py one of 8 replicates took other actions and its GP improved
+  the map's predictions by 1 % instead of the 15 % the test asks of every replicate, so
+  that file stays optimised. ``JAXMDRL_FAST_COMPILE=0`` keeps the optimisations on
+  everywhere.
 """
 
 import os
@@ -161,6 +179,21 @@ def pytest_xdist_make_scheduler(config, log):
             return work_unit(nodeid)
 
     return _Scheduling(config, log)
+
+
+FAST_COMPILE = os.environ.get("JAXMDRL_FAST_COMPILE", "1") != "0"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def xla_effort(request):
+    """XLA's optimisations mostly off (``jax_disable_most_optimizations``: LLVM at O0, no
+    expensive passes) while a test file runs, unless the file is marked ``xla_optimized``
+    (see the module doc; ``JAXMDRL_FAST_COMPILE=0`` keeps them on everywhere)."""
+    fast = FAST_COMPILE and request.node.get_closest_marker("xla_optimized") is None
+    prev = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", fast)
+    yield fast
+    jax.config.update("jax_disable_most_optimizations", prev)
 
 
 @pytest.fixture

@@ -14,6 +14,8 @@ from scipy.stats import norm
 from jaxmdrl import bo, gp
 from jaxmdrl.utils import UsageError
 
+pytestmark = pytest.mark.xla_optimized  # its BO loops run longer than they compile (O0: 306 -> 610 s)
+
 
 # --------------------------------------------------------------------------- acquisitions
 def test_acquisitions_match_formulas():

@@ -68,6 +68,8 @@ import pytest
 from jaxmdrl import discrepancy as dc
 from jaxmdrl.discrepancy._workflow import _heldout_errors
 
+pytestmark = pytest.mark.xla_optimized  # MJX replays of the hexapod run long (O0: 233 -> 593 s)
+
 HEXAPOD = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets", "hexapod.xml")
 EFFECT = ("actuator_gain", "actuator:knee0", 0.5)
 # the effects a weak servo is confounded with (B.6), to keep the search small

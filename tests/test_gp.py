@@ -121,12 +121,24 @@ def test_lml_gradient_matches_autodiff_through_cholesky(x64):
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
 
 
+@pytest.mark.parametrize("optimized", [True, False], ids=["xla-optimized", "xla-O0"])
 @pytest.mark.parametrize("dim", [1, 3])
-def test_matern_lml_and_gradient_under_jit_match_float64(dim):
+def test_matern_lml_and_gradient_under_jit_match_float64(dim, optimized):
     """float32, jit of value-and-gradient, data as a closed-over constant and as an
-    argument: the Matérn 5/2 log likelihood and its gradient match a NumPy float64
-    transcription (central differences). Without the barrier on r2 in Matern52ARD, XLA
-    computed k(x, x) = 1.002 s2 here (1-D) and a length-scale gradient of -1,728 vs 0.72."""
+    argument, with XLA's optimisations on and off: the Matérn 5/2 log likelihood and its
+    gradient match a NumPy float64 transcription (central differences). Without a zero
+    diagonal for r2 (gp._kernels._scaled_sqdist), the optimised build computed k(x, x) =
+    1.002 s2 here (1-D) and a length-scale gradient of -1,728 vs 0.72; with r2 behind an
+    optimisation barrier instead, the O0 build returned NaN for both."""
+    prev = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", not optimized)
+    try:
+        _check_matern_lml_and_gradient(dim)
+    finally:
+        jax.config.update("jax_disable_most_optimizations", prev)
+
+
+def _check_matern_lml_and_gradient(dim):
     rng = np.random.default_rng(0)
     X = rng.uniform(-3, 3, (25, dim))
     y = np.sin(2 * X[:, 0]) + 0.3 * X.sum(1) + 0.1 * rng.normal(size=25)

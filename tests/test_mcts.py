@@ -16,6 +16,8 @@ import pytest
 from jaxmdrl.mcts import (MCTSConfig, MCTSProblem, best_child, merge_root_stats, root_stats,
                           search, search_batch)
 
+pytestmark = pytest.mark.xla_optimized  # measured no faster with the optimisations off (43 -> 50 s)
+
 # ---------------------------------------------------------------- bandit
 
 

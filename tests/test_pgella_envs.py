@@ -4,9 +4,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
 from jaxmdrl.envs import unicycle as U
 from jaxmdrl.envs import wheeled as W
+
+pytestmark = pytest.mark.xla_optimized  # measured no faster with the optimisations off (17.5 -> 20 s)
 
 
 def test_polar_state_and_features_match_float64_formulas():

@@ -45,12 +45,25 @@ class Kernel:
 
 @full_precision
 def _scaled_sqdist(log_lengthscale, X1, X2):
-    """Squared distance ``sum_d ((x1_d - x2_d) / l_d)^2`` -> ``[N, M]`` (clamped at 0)."""
+    """Squared distance ``sum_d ((x1_d - x2_d) / l_d)^2`` -> ``[N, M]``, exactly 0 where the
+    expansion |a|^2 + |b|^2 - 2 a.b cannot tell it from 0.
+
+    That expansion (a matrix product, fast) cancels: for equal rows it leaves a rounding
+    residue of up to about D eps (|a|^2 + |b|^2), and XLA may compute it once per fusion
+    that reads it, with another residue each time. Under jit of a gradient on a CPU the
+    Matérn 5/2 polynomial once saw r ~ 1e-3 where exp(-sqrt5 r) saw r = 0, so k(x, x) was
+    1.002 s2 and the length-scale gradient of the log likelihood -1,728 instead of 0.72
+    (tests/test_gp.py). Values below ``(D + 8) eps (|a|^2 + |b|^2)`` are therefore set to 0:
+    every fusion then agrees on the diagonal, and a distance that small changes a kernel
+    by a relative r^2, below float32's resolution of it.
+    """
     inv = jnp.exp(-log_lengthscale)
     A = X1 * inv
     B = X2 * inv
-    d2 = (jnp.sum(A * A, -1)[:, None] + jnp.sum(B * B, -1)[None, :] - 2.0 * A @ B.T)
-    return jnp.maximum(d2, 0.0)
+    norms = jnp.sum(A * A, -1)[:, None] + jnp.sum(B * B, -1)[None, :]
+    d2 = norms - 2.0 * A @ B.T
+    resolution = (A.shape[-1] + 8) * jnp.finfo(d2.dtype).eps * norms
+    return jnp.where(d2 > resolution, d2, 0.0)
 
 
 class _StationaryARD(Kernel):
@@ -72,15 +85,13 @@ class _StationaryARD(Kernel):
     def _distance(self, X1, X2):
         """``(r, r^2)`` of the scaled distance, ``[N, M]`` each, for the Matérn kernels.
 
-        The barrier makes every use read the same r2. Without it XLA may recompute r2
-        inside each fusion that needs it, and the cancelling |a|^2 + |b|^2 - 2 a.b then
-        comes out 0 in one fusion and ~1e-7 in another (seen on a CPU, under jit of a
-        gradient): the Matérn 5/2 polynomial saw r ~ 1e-3 where exp(-sqrt5 r) saw r = 0,
-        so k(x, x) was 1.002 s2 and the length-scale gradient of the log likelihood
-        -1,728 instead of 0.72, and a fit stopped where it started. The double-where:
-        r = sqrt(r2) has an infinite derivative at 0, k(r) does not.
+        The double-where: r = sqrt(r2) has an infinite derivative at 0, k(r) does not.
+        Until 2026-12-21 r2 went through ``lax.optimization_barrier`` so that every use
+        read one copy; with XLA's optimisations off (``JAX_DISABLE_MOST_OPTIMIZATIONS=1``,
+        jaxlib 0.10.2, CPU) that barrier made the value and gradient of the 1-D log
+        likelihood NaN. :func:`_scaled_sqdist`'s threshold makes the copies agree instead.
         """
-        r2 = jax.lax.optimization_barrier(_scaled_sqdist(self.log_lengthscale, X1, X2))
+        r2 = _scaled_sqdist(self.log_lengthscale, X1, X2)
         pos = r2 > 0
         return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0), r2
 
