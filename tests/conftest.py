@@ -41,7 +41,10 @@
   199 -> 141 s, test_cmaes.py 321 -> 264 s, test_hexapod.py 126 -> 73 s, test_ite.py
   124 -> 88 s, the x64 re-run 123 -> 86 s, the qd and gp_bo notebooks 62 -> 38 s and 57 ->
   34 s; the files whose programs run long (MJX replays, BO loops) stay optimised: O0 made
-  test_discrepancy_hexapod.py 233 -> 593 s and test_bo.py 306 -> 610 s. Same programs,
+  test_discrepancy_hexapod.py 233 -> 593 s and test_bo.py 306 -> 610 s, and the files
+  that gained nothing (test_qd.py, test_mcts.py, ...) stay optimised too. On two workers,
+  six of the slowest files (Black-DROPS, GP, MAP-Elites, RTE, hexapod, IT&E) took 617 s
+  optimised and 511 s with ``xla_effort`` (summed 1,166 -> 900 s). Same programs,
   same random draws; float results differ in the last bits. Two findings of that run:
   the O0 build returned NaN for the Matérn likelihood of tests/test_gp.py while r2 went
   through an optimisation barrier (mended in gp._kernels; the test now runs both builds),
@@ -127,20 +130,20 @@ quiet_import_mjx()
 
 
 # Seconds each unit of work (a test file; each notebook on its own) took on the 2-core CI
-# machine, cold cache, two workers (2026-12-21; the notebooks that reuse their test's
-# programs measured alone after it). The workers take the longest units first
-# (longest-processing-time-first scheduling), so that no long file is left to run alone at
-# the end, and each notebook comes after the test file whose compiled programs it reuses
-# from the shared compilation cache. A unit missing here counts as 20 s.
+# machine, cold cache, two workers (2026-12-21, with ``xla_effort``). The workers take the
+# longest units first (longest-processing-time-first scheduling), so that no long file is
+# left to run alone at the end, and each notebook comes after the test file whose compiled
+# programs it reuses from the shared compilation cache. A unit missing here counts as 20 s.
 _COST_S = {
-    "test_bo.py": 358, "test_blackdrops.py": 314, "test_qd.py": 280,
-    "test_discrepancy_hexapod.py": 275, "test_cmaes.py": 252, "test_rte.py": 219,
-    "test_gp.py": 217, "test_x64_subset.py": 200, "test_discrepancy.py": 196,
-    "test_hexapod.py": 144, "test_ite.py": 129, "test_pgella.py": 84,
-    "test_replicates.py": 75, "test_rte_hexapod.py": 72, "qd.ipynb": 65, "gp_bo.ipynb": 64,
-    "test_cartpole_pendubot.py": 62, "rte.ipynb": 40, "ite.ipynb": 39, "test_mcts.py": 38,
-    "test_pytrees.py": 38, "blackdrops.ipynb": 35, "test_policies.py": 34, "cmaes.ipynb": 31,
-    "discrepancy.ipynb": 25, "pgella.ipynb": 21, "test_parallel.py": 40,
+    "test_cmaes.py": 243, "test_bo.py": 225, "test_discrepancy_hexapod.py": 221,
+    "test_blackdrops.py": 195, "test_gp.py": 179, "test_qd.py": 170,
+    "test_discrepancy.py": 177, "test_x64_subset.py": 116, "test_rte.py": 115,
+    "test_ite.py": 115, "test_hexapod.py": 115, "test_rte_hexapod.py": 74,
+    "test_replicates.py": 69, "test_cartpole_pendubot.py": 62, "gp_bo.ipynb": 58,
+    "qd.ipynb": 48, "test_mcts.py": 46, "test_parallel.py": 42, "ite.ipynb": 42,
+    "test_pgella.py": 39, "test_pytrees.py": 35, "rte.ipynb": 32, "blackdrops.ipynb": 30,
+    "cmaes.ipynb": 26, "test_cli.py": 22, "test_pgella_envs.py": 22,
+    "discrepancy.ipynb": 21, "pgella.ipynb": 20,
 }
 
 
@@ -191,9 +194,17 @@ def xla_effort(request):
     (see the module doc; ``JAXMDRL_FAST_COMPILE=0`` keeps them on everywhere)."""
     fast = FAST_COMPILE and request.node.get_closest_marker("xla_optimized") is None
     prev = jax.config.read("jax_disable_most_optimizations")
+    prev_env = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS")
     jax.config.update("jax_disable_most_optimizations", fast)
+    # and in the processes a test starts: a run resumed in a subprocess must compile as the
+    # uninterrupted run it is compared with, bit for bit (tests/test_qd.py)
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = str(int(fast))
     yield fast
     jax.config.update("jax_disable_most_optimizations", prev)
+    if prev_env is None:
+        os.environ.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
+    else:
+        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = prev_env
 
 
 @pytest.fixture

@@ -14,7 +14,7 @@ from scipy.stats import norm
 from jaxmdrl import bo, gp
 from jaxmdrl.utils import UsageError
 
-pytestmark = pytest.mark.xla_optimized  # its BO loops run longer than they compile (O0: 306 -> 610 s)
+pytestmark = pytest.mark.xla_optimized  # BO loops run long (O0: 306 -> 610 s)
 
 
 # --------------------------------------------------------------------------- acquisitions

@@ -20,7 +20,7 @@ from jaxmdrl import discrepancy as dc
 from jaxmdrl.cli import main as cli_main
 from jaxmdrl.utils import UsageError
 
-pytestmark = pytest.mark.xla_optimized  # MJX replays and fits: they run longer than they compile (O0: 87 -> 319 s)
+pytestmark = pytest.mark.xla_optimized  # MJX replays and fits run long (O0: 87 -> 319 s)
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "jaxmdrl", "envs", "assets")
 CARTPOLE = os.path.join(ASSETS, "cartpole.xml")

@@ -16,7 +16,7 @@ import pytest
 from jaxmdrl.mcts import (MCTSConfig, MCTSProblem, best_child, merge_root_stats, root_stats,
                           search, search_batch)
 
-pytestmark = pytest.mark.xla_optimized  # measured no faster with the optimisations off (43 -> 50 s)
+pytestmark = pytest.mark.xla_optimized  # no faster with optimisations off (43 -> 50 s)
 
 # ---------------------------------------------------------------- bandit
 

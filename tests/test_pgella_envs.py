@@ -9,7 +9,7 @@ import pytest
 from jaxmdrl.envs import unicycle as U
 from jaxmdrl.envs import wheeled as W
 
-pytestmark = pytest.mark.xla_optimized  # measured no faster with the optimisations off (17.5 -> 20 s)
+pytestmark = pytest.mark.xla_optimized  # no faster with optimisations off (17.5 -> 20 s)
 
 
 def test_polar_state_and_features_match_float64_formulas():

@@ -16,6 +16,8 @@ import pytest
 from jaxmdrl import qd
 from jaxmdrl.qd._variation import fast_bits, normal16
 
+pytestmark = pytest.mark.xla_optimized  # no faster with optimisations off (164 -> 174 s)
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -19,7 +19,7 @@ import pytest
 from jaxmdrl.replicates import run_replicates
 from jaxmdrl.utils import UsageError, load_npz, save_npz_atomic
 
-pytestmark = pytest.mark.xla_optimized  # measured no faster with the optimisations off (43 -> 45 s)
+pytestmark = pytest.mark.xla_optimized  # no faster with optimisations off (43 -> 45 s)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -17,7 +17,7 @@ import pytest
 from jaxmdrl.envs import hexapod
 from jaxmdrl.methods import rte
 
-pytestmark = pytest.mark.xla_optimized  # see tests/conftest.py: its GP check holds for the draws of the optimised build
+pytestmark = pytest.mark.xla_optimized  # see tests/conftest.py (xla_effort)
 
 B = 8           # replicates per method
 DAMAGE = "leg-1"
