@@ -13,7 +13,6 @@ per input dimension (ARD, R&W eq. 5.2).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from jaxmdrl.utils import dataclass, full_precision
