@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 
 def _as_vector(values, n: int, name: str) -> jax.Array:
@@ -83,6 +83,7 @@ class NNPolicy(_PolicyBase):
         b2 = params[o:o + a]
         return {"W1": w1, "b1": b1, "W2": w2, "b2": b2}
 
+    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         """``u [..., A]`` in ``[-max_u, max_u]`` for ``x [..., I]`` and ``params [D]``."""
         p = self.unflatten(params)
@@ -124,6 +125,7 @@ class RBFPolicy(_PolicyBase):
         log_ell = params[o:o + a * i].reshape(a, i)
         return {"C": c, "Y": y, "log_ell": log_ell}
 
+    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         p = self.unflatten(params)
         z = self._scaled(x)
@@ -156,6 +158,7 @@ class LinearPolicy(_PolicyBase):
         i, a = self.input_dim, self.action_dim
         return {"W": params[:a * i].reshape(a, i), "b": params[a * i:a * i + a]}
 
+    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         p = self.unflatten(params)
         return self._umax() * jnp.clip(self._scaled(x) @ p["W"].T + p["b"], -1.0, 1.0)
