@@ -81,10 +81,14 @@ def sensitivity(kp: float, kv: float) -> str:
 
 
 def _oracle_table(map_path: str):
-    """The map's oracle table (``X_map.npz`` -> ``X_oracle.npz``, as the shipped map has), or
-    None."""
+    """The map's native oracle tables ``{"oracle/leg-k": [C]}`` (``X_map.npz`` ->
+    ``X_oracle.npz``, as the shipped map has), or None."""
     table = map_path.replace("_map.npz", "_oracle.npz")
-    return np.load(table) if os.path.exists(table) and table != map_path else None
+    if not os.path.exists(table) or table == map_path:
+        return None
+    with np.load(table) as f:  # both layouts: oracle/<damage> and oracle/<backend>/<damage>
+        return {k.replace("oracle/native/", "oracle/"): f[k] for k in f.files
+                if k.startswith("oracle/") and (k.count("/") == 1 or "/native/" in k)}
 
 
 def oracle_robustness(map_path: str, top: int = 30) -> None:

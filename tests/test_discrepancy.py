@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import mujoco
 import numpy as np
@@ -272,11 +273,15 @@ def test_replay_lowers_without_lapack_custom_calls(cartpole):
     seg = _data.device_chunk(_data.segments(meas, np.arange(2), 3, 2, 4, 4, np.ones(4), np.ones(2))[0])
     th = np.asarray(lib.theta0, np.float32)
     guarded = dc.Simulator(cartpole, lib, cfg, 0.02)
+    # lowered for the CPU (the guard's platform) wherever the test runs
     with _sim.hlo_linalg_lowering():
-        text = guarded._jvp.lower(th, th, seg).as_text()
+        text = guarded._jvp.trace(th, th, seg).lower(lowering_platforms=("cpu",)).as_text()
     assert "cholesky" in text and "triangular_solve" in text
-    assert "lapack" not in text and "custom_call" not in text
-    plain = dc.Simulator(cartpole, lib, cfg, 0.02)._jvp.lower(th, th, seg).as_text()
+    # no LAPACK kernel, and no custom call but buffer allocation (jaxlib 0.11's empty arrays)
+    assert "lapack" not in text
+    assert set(re.findall(r"custom_call @(\w+)", text)) <= {"AllocateBuffer"}, text
+    plain = dc.Simulator(cartpole, lib, cfg, 0.02)._jvp.trace(th, th, seg).lower(
+        lowering_platforms=("cpu",)).as_text()
     assert "lapack_spotrf" in plain and "lapack_strsm" in plain
 
 

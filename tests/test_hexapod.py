@@ -314,7 +314,9 @@ def test_brax_env_steps_like_direct_mjx():
             d = mjx.step(m, d.replace(ctrl=c))
             return d, d.qpos
 
-        _, qpos = jax.lax.scan(direct, s0.pipeline_state, ctrls.astype(jnp.float32))
+        # the reference at full float32 precision, as the env steps (no TF32 on GPUs)
+        with jax.default_matmul_precision("highest"):
+            _, qpos = jax.lax.scan(direct, s0.pipeline_state, ctrls.astype(jnp.float32))
         return env_out, qpos, s0.pipeline_state.qpos
 
     (env_qpos, obs, reward, done), qpos, qpos0 = both(jax.random.key(0), actions, ctrls)

@@ -198,7 +198,42 @@ def test_shipped_map_and_oracle_cache_are_real_evaluations():
                                    atol=2e-2)
 
 
-def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys):
+def test_oracle_cache_keeps_each_backends_tables_and_never_writes_into_the_package(
+        tmp_path, monkeypatch):
+    """MJX tables (a GPU's ``jaxmdrl ite``) added to a cache that holds native tables leave
+    those as they were (each backend's run is compared with its own oracle; on an H100 a
+    run once replaced the shipped native tables, and test_ite then found none), and the
+    shipped map's new tables go to the user's cache, not into the installed package."""
+    import shutil
+
+    from jaxmdrl.commands.ite import oracle_cache_paths
+
+    archive, _, native = _shipped()
+    cache = tmp_path / "oracle.npz"
+    shutil.copy(shipped_oracle_path(), cache)  # the shipped file's first format
+    rng = np.random.default_rng(0)
+    mjx_tables = {"leg-0": rng.normal(size=archive.num_cells), "leg-3": rng.normal(size=archive.num_cells)}
+    ite.save_oracle_cache(str(cache), archive, mjx_tables, "mjx", 5.0)
+    ite.save_oracle_cache(str(cache), archive, {"leg-1": mjx_tables["leg-0"] + 1}, "mjx", 5.0)
+    back_native = ite.load_oracle_cache(str(cache), archive, "native", 5.0)
+    assert sorted(back_native) == sorted(native)
+    for k in native:
+        np.testing.assert_array_equal(back_native[k], native[k])
+    back_mjx = ite.load_oracle_cache(str(cache), archive, "mjx", 5.0)
+    assert sorted(back_mjx) == ["leg-0", "leg-1", "leg-3"]
+    np.testing.assert_array_equal(back_mjx["leg-3"], mjx_tables["leg-3"])
+    np.testing.assert_array_equal(back_mjx["leg-1"], mjx_tables["leg-0"] + 1)
+    assert ite.load_oracle_cache(str(cache), archive, "native", 4.0) == {}  # other episodes
+    # the shipped map: read the package's tables, then the user's; write only the user's
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    reads, write = oracle_cache_paths(None, None)
+    assert reads == [shipped_oracle_path(), write]
+    assert write == str(tmp_path / "xdg" / "jaxmdrl" / "hexapod_oracle.npz")
+    assert oracle_cache_paths("m.npz", None) == (["m.oracle.npz"], "m.oracle.npz")
+    assert oracle_cache_paths("m.npz", "c.npz") == (["c.npz"], "c.npz")
+
+
+def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch):
     """Issue 4's setting, through ``jaxmdrl ite``: the 6 single-leg removals x 10 seeds,
     5 % measurement noise per trial, medians over seeds.
 
@@ -214,12 +249,17 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys):
     good, not the best, gait; given all 15 trials without the stop rule it still reaches
     only 0.79 and 0.64 of the oracle for legs 1 and 2.
     """
+    from jaxmdrl.commands.ite import user_oracle_path
+
     assert SHIPPED
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))  # a GPU's MJX oracle lands here
     out = tmp_path / "ite.json"
     assert cli_main(["ite", "--damage", "leg-0..leg-5", "--seeds", "10", "--obs-noise", "0.05",
                      "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     archive, _, tables = _shipped()
+    if res["config"]["backend"] != "native":  # auto on a GPU: compared with MJX's own oracle
+        tables = ite.load_oracle_cache(user_oracle_path(), archive, res["config"]["backend"], 5.0)
     intact = np.asarray(archive.fitness)
     filled = np.isfinite(intact)
     best_intact = int(np.argmax(intact))

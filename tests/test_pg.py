@@ -15,7 +15,9 @@ _C = np.array([0.3, -0.2, 0.5, 0.1, -0.4])
 def _quadratic_return(theta):
     # J(theta) = -(theta - c)^T H (theta - c); grad J = -2 H (theta - c)
     e = theta - jnp.asarray(_C, theta.dtype)
-    return -e @ jnp.asarray(_H, theta.dtype) @ e
+    # the reference return itself exact to float32 (no TensorFloat-32 products on GPUs)
+    return -jnp.dot(e, jnp.dot(jnp.asarray(_H, theta.dtype), e, precision="highest"),
+                    precision="highest")
 
 
 def _episode(key, theta):

@@ -24,6 +24,24 @@ def shipped_oracle_path() -> str:
                         "hexapod_oracle.npz")
 
 
+def user_oracle_path() -> str:
+    """Where oracle tables of the shipped map that the package does not ship are cached
+    (``$XDG_CACHE_HOME/jaxmdrl``, default ``~/.cache/jaxmdrl``): never inside the package,
+    which may be read-only and whose native tables a GPU's MJX tables must not replace."""
+    where = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    return os.path.join(where, "jaxmdrl", "hexapod_oracle.npz")
+
+
+def oracle_cache_paths(map_path: str | None, oracle_cache: str | None) -> tuple[list, str]:
+    """(the caches to read, in order, and the one new tables are written to)."""
+    if oracle_cache:
+        return [oracle_cache], oracle_cache
+    if map_path is None:  # the shipped map: its native tables ship with the package
+        return [shipped_oracle_path(), user_oracle_path()], user_oracle_path()
+    cache = os.path.splitext(map_path)[0] + ".oracle.npz"
+    return [cache], cache
+
+
 def acceptance_misses(s: dict) -> list[str]:
     """Which of issue 4's conditions (>= 0.9 of the oracle, <= 15 trials, faster than the
     intact robot's best gait) a damage's summary misses; empty = accepted."""
@@ -99,9 +117,10 @@ def run(args) -> int:
                            lengthscale=args.lengthscale, kappa=args.kappa,
                            exclude_tried=args.no_repeat,
                            obs_noise=args.obs_noise, episode_s=episode_s).validate()
-    cache = args.oracle_cache or (shipped_oracle_path() if args.map is None
-                                  else os.path.splitext(path)[0] + ".oracle.npz")
-    tables = ite.load_oracle_cache(cache, archive, backend, episode_s)
+    reads, cache = oracle_cache_paths(args.map, args.oracle_cache)
+    tables = {}
+    for p in reversed(reads):  # the first path wins
+        tables.update(ite.load_oracle_cache(p, archive, backend, episode_s))
     missing = [d for d in damages if d not in tables]
     t0 = time.perf_counter()
     if missing:
@@ -110,7 +129,11 @@ def run(args) -> int:
         for d in missing:
             tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s,
                                          physics=meta.get("physics", "default"))
-        ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
+        try:
+            ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
+        except OSError as e:  # a read-only folder: run on, the tables are in memory
+            print(f"note: the oracle tables were not cached ({e}); pass --oracle-cache PATH "
+                  "to keep them", flush=True)
     t1 = time.perf_counter()
     summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,
                                            args.seeds, config, backend, tables)

@@ -49,6 +49,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy._effects import Library
+from jaxmdrl.utils import full_precision
 from jaxmdrl.utils import hlo_linalg_lowering  # noqa: F401  (also used as _sim.hlo_linalg_lowering)
 
 
@@ -262,7 +263,7 @@ class Simulator:
                     stop = mdiag * vfree / h
                     frc = -jnp.sign(stop) * jnp.minimum(jnp.abs(stop), fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
-                return mjx.step(mm, d), None
+                return full_precision(mjx.step)(mm, d), None  # no TF32 on GPUs
 
             def sample(d, k):
                 taus = k * dtf + jnp.arange(n_sub) * h

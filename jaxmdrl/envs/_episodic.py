@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 _ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
@@ -190,6 +190,7 @@ class EpisodicTask:
         h = self.physics_dt
         return jax.lax.fori_loop(0, self.substeps, lambda i, x: rk4(f, x, h), s)
 
+    @full_precision  # no TensorFloat-32 in the physics on GPUs
     def mjx_step(self, s: jax.Array, u: jax.Array) -> jax.Array:
         """One control period stepped by MJX on the MJCF model (``substeps`` mjx.step)."""
         from mujoco import mjx

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxmdrl.utils import check
+from jaxmdrl.utils import check, full_precision
 
 BACKENDS = ("auto", "mjx", "native")
 REDUCTIONS = ("mean", "min", "max", "last", "any_nonfinite")
@@ -250,7 +250,9 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
                                    unroll=spec.unroll)
         return _reduce_finish(spec, acc)
 
-    fn = jax.vmap(one, in_axes=(0, 0 if batch_edit else None))
+    # physics at full float32 precision on GPUs: TensorFloat-32 products moved the hexapod's
+    # 5-s distances by up to 5 % on an H100 (tests/test_ite.py's shipped-map check)
+    fn = full_precision(jax.vmap(one, in_axes=(0, 0 if batch_edit else None)))
     spec._cache[key] = fn
     return fn
 

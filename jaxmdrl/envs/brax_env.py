@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 
-from jaxmdrl.utils import check
+from jaxmdrl.utils import check, full_precision
 
 ACTION_MODES = ("ctrl", "unit")
 
@@ -86,6 +86,7 @@ class MJXEnv(Env):
         self._ctrl_half = np.asarray((hi - lo) / 2, np.float32)
 
     # -- brax Env interface
+    @full_precision  # no TensorFloat-32 in the physics on GPUs
     def reset(self, rng: jax.Array) -> State:
         key_q, key_v = jax.random.split(rng)
         n = self._reset_noise
@@ -99,6 +100,7 @@ class MJXEnv(Env):
         return State(pipeline_state=d, obs=self._obs_fn(d), reward=zero, done=zero,
                      metrics={"reward": zero}, info={})
 
+    @full_precision
     def step(self, state: State, action: jax.Array) -> State:
         d0 = state.pipeline_state
         ctrl = self.ctrl_from_action(action).astype(d0.ctrl.dtype)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxmdrl.utils import check, dataclass, static_field
+from jaxmdrl.utils import check, dataclass, full_precision, static_field
 
 XML_PATH = os.path.join(os.path.dirname(__file__), "assets", "diffdrive.xml")
 WHEEL_RADIUS = 0.05      # [m]
@@ -127,6 +127,7 @@ class Rollout:
         return self.pose[..., -1, :]
 
 
+@full_precision  # no TensorFloat-32 in the physics on GPUs
 def rollout(pose: jax.Array, wheels: jax.Array, gains: jax.Array,
             action_s: float = ACTION_S) -> Rollout:
     """Simulate one action in MJX from ``pose`` [3]. Pure and jittable; vmap for batches.

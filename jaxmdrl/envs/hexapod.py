@@ -57,7 +57,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.envs import backends as _backends
-from jaxmdrl.utils import check, dataclass, static_field
+from jaxmdrl.utils import check, dataclass, full_precision, static_field
 
 XML_PATH = os.path.join(os.path.dirname(__file__), "assets", "hexapod.xml")
 N_LEGS = 6
@@ -178,6 +178,7 @@ def _circulant() -> np.ndarray:
 _SMOOTH = _circulant()
 
 
+@full_precision  # the smoothing product, exact to float32 on GPUs too
 def signals(genotype: jax.Array) -> jax.Array:
     """The 12 smoothed periodic signals of one genotype [36] -> [6 legs, 2 signals, 100]."""
     g = jnp.reshape(genotype, (N_LEGS, 2, 3))

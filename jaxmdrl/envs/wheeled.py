@@ -29,7 +29,7 @@ import mujoco
 from mujoco import mjx
 
 from jaxmdrl.envs import unicycle as _uni
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "wheeled.xml")
 WHEEL_RADIUS = 0.035   # m
@@ -93,6 +93,7 @@ def reset(m: mjx.Model, start: jax.Array) -> mjx.Data:
     return d.replace(qpos=qpos)
 
 
+@full_precision  # no TensorFloat-32 in the physics on GPUs
 def control_step(cfg: WheeledConfig, m: mjx.Model, d: mjx.Data, action: jax.Array,
                  disturbance: jax.Array) -> mjx.Data:
     """One control period: hold the wheel targets for ``dt / timestep`` MJX steps."""

@@ -61,6 +61,20 @@ def _cholesky_jvp(primals, tangents):
     return L, L @ phi
 
 
+def _unfused(*blocks):
+    """``blocks`` as they are, but on GPUs behind an optimisation barrier.
+
+    XLA:GPU (jaxlib 0.11.2, H100 and H200) fuses the block gathers below into the Triton
+    matrix-product kernels and then aborts the process while tiling that fusion
+    (``triton_tiling_propagation.cc: Check failed: src_fragment_it != ...``; float64,
+    ``C = 17``). The barrier keeps the gathers out of the product's fusion. The CPU
+    program is left as it was.
+    """
+    if jax.default_backend() == "cpu":
+        return blocks
+    return jax.lax.optimization_barrier(blocks)
+
+
 def _merge_levels(Lp, inv, s):
     """Merge inverses of the diagonal ``s``-blocks ``inv [P/s, s, s]`` of a lower-triangular
     ``Lp [P, P]`` (``P = s 2^k``) in pairs, level by level, into ``Lp^-1``."""
@@ -69,9 +83,8 @@ def _merge_levels(Lp, inv, s):
         nb = P // (2 * s)
         x = Lp.reshape(nb, 2, s, nb, 2, s)
         i = jnp.arange(nb)
-        B = x[i, 1, :, i, 0, :]  # [nb, s, s] lower-left block of each diagonal 2s-block
-        A_inv = inv[0::2]
-        D_inv = inv[1::2]
+        # B [nb, s, s]: the lower-left block of each diagonal 2s-block
+        B, A_inv, D_inv = _unfused(x[i, 1, :, i, 0, :], inv[0::2], inv[1::2])
         off = -D_inv @ B @ A_inv
         top = jnp.concatenate([A_inv, jnp.zeros_like(A_inv)], axis=2)
         bottom = jnp.concatenate([off, D_inv], axis=2)
@@ -108,5 +121,6 @@ def tril_inverse(L):
         nb = P // b
         x = Lp.reshape(nb, b, nb, b)
         i = jnp.arange(nb)
-        base = jax.vmap(tril_inverse)(x[i, :, i, :])  # [nb, b, b] inverses of the base blocks
+        (diag,) = _unfused(x[i, :, i, :])
+        base = jax.vmap(tril_inverse)(diag)  # [nb, b, b] inverses of the base blocks
     return _merge_levels(Lp, base, b)[:C, :C]

@@ -349,10 +349,11 @@ def map_fingerprint(archive: MapElitesArchive) -> str:
     return h.hexdigest()[:16]
 
 
-def load_oracle_cache(path: str | None, archive: MapElitesArchive, backend: str,
-                      episode_s: float) -> dict:
-    """Oracle tables ``{damage: [C]}`` cached in ``path`` for this very map, backend and
-    episode length (an empty dict when there is none or it belongs to another map)."""
+def _read_oracle_cache(path: str | None, archive: MapElitesArchive, episode_s: float) -> dict:
+    """``{backend: {damage: [C]}}`` cached in ``path`` for this map and episode length.
+
+    Files hold ``oracle/<backend>/<damage>``; the first ones (the shipped cache) hold
+    ``oracle/<damage>`` for the one ``backend`` their meta names."""
     import json
     import os
 
@@ -360,19 +361,39 @@ def load_oracle_cache(path: str | None, archive: MapElitesArchive, backend: str,
         return {}
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
-        if (meta.get("fingerprint") != map_fingerprint(archive) or meta.get("backend") != backend
-                or meta.get("episode_s") != episode_s):
+        if meta.get("fingerprint") != map_fingerprint(archive) or meta.get("episode_s") != episode_s:
             return {}
-        return {k[len("oracle/"):]: np.asarray(f[k]) for k in f.files if k.startswith("oracle/")}
+        out: dict = {}
+        for k in f.files:
+            if k.startswith("oracle/"):
+                parts = k.split("/")
+                b, d = (meta.get("backend"), parts[1]) if len(parts) == 2 else parts[1:]
+                out.setdefault(b, {})[d] = np.asarray(f[k])
+        return out
+
+
+def load_oracle_cache(path: str | None, archive: MapElitesArchive, backend: str,
+                      episode_s: float) -> dict:
+    """Oracle tables ``{damage: [C]}`` cached in ``path`` for this very map, backend and
+    episode length (an empty dict when there is none or it belongs to another map)."""
+    return _read_oracle_cache(path, archive, episode_s).get(backend, {})
 
 
 def save_oracle_cache(path: str, archive: MapElitesArchive, tables: dict, backend: str,
                       episode_s: float) -> None:
-    """Write the oracle tables of this map (atomically) for :func:`load_oracle_cache`."""
+    """Write the oracle tables of this map (atomically) for :func:`load_oracle_cache`.
+
+    Tables of other backends already in ``path`` for the same map and episode length are
+    kept: MJX and native MuJoCo give different (chaotic, 5-s) distances, and each backend's
+    run is compared with its own oracle."""
     import json
 
     from jaxmdrl.utils import save_npz_atomic
 
-    meta = {"fingerprint": map_fingerprint(archive), "backend": backend, "episode_s": episode_s}
+    per_backend = _read_oracle_cache(path, archive, episode_s)
+    per_backend[backend] = {**per_backend.get(backend, {}), **tables}
+    meta = {"fingerprint": map_fingerprint(archive), "episode_s": episode_s,
+            "backends": sorted(per_backend)}
     save_npz_atomic(path, meta=np.asarray(json.dumps(meta)),
-                    **{f"oracle/{k}": np.asarray(v, np.float64) for k, v in tables.items()})
+                    **{f"oracle/{b}/{k}": np.asarray(v, np.float64)
+                       for b, tab in per_backend.items() for k, v in tab.items()})

@@ -29,7 +29,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from jaxmdrl.utils import dataclass, static_field
+from jaxmdrl.utils import dataclass, full_precision, static_field
 
 EpisodeFn = Callable[[jax.Array, jax.Array], tuple]
 
@@ -69,6 +69,7 @@ class PGInfo:
     grad: jax.Array
 
 
+@full_precision  # the estimators' products and solves: no TensorFloat-32 on GPUs
 def linear_gaussian_score(features: jax.Array, noise: jax.Array, sigma) -> jax.Array:
     """Score sum_h grad_theta log N(a_h; theta^T phi_h, sigma^2) of a linear-Gaussian policy.
 
@@ -78,6 +79,7 @@ def linear_gaussian_score(features: jax.Array, noise: jax.Array, sigma) -> jax.A
     return jnp.reshape(features.T @ noise, (-1,)) / jnp.square(sigma)
 
 
+@full_precision
 def fd_gradient(d_theta: jax.Array, d_return: jax.Array, ridge: float = 1e-10) -> jax.Array:
     """Regression estimate (dTheta^T dTheta)^-1 dTheta^T dJ of the gradient (seed §3.2).
 
@@ -126,6 +128,7 @@ def reinforce_gradient(score: jax.Array, ret: jax.Array) -> jax.Array:
     return jnp.mean(score * (ret[:, None] - baseline[None]), axis=0)
 
 
+@full_precision
 def enac_gradient(score: jax.Array, ret: jax.Array, ridge: float = 1e-9) -> jax.Array:
     """Episodic natural actor-critic: least squares of R_i on [psi_i^T, 1].
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmdrl.utils import check, dataclass, static_field
+from jaxmdrl.utils import check, dataclass, full_precision, static_field
 
 
 @dataclass
@@ -98,6 +98,7 @@ class CVTTessellation:
     def num_descriptors(self) -> int:
         return int(self.centroids.shape[1])
 
+    @full_precision  # TensorFloat-32 distances put 0.4 % of samples in a farther cell (H100)
     def index(self, descriptors: jax.Array) -> jax.Array:
         """Cell ids ``[B] int32`` of ``descriptors [B, E]``: the nearest centroid."""
         c = self.centroids.astype(descriptors.dtype)
