@@ -274,4 +274,28 @@ def full_precision(fn):
     return wrapped
 
 
+@contextlib.contextmanager
+def xla_optimizations(enabled: bool, subprocesses: bool = False):
+    """Compile the programs first traced in this block with XLA's optimisations on, or
+    mostly off (``enabled=False``: ``jax_disable_most_optimizations``, LLVM at O0 and no
+    expensive passes; faster compiles, slower runs). ``subprocesses=True`` also sets
+    ``JAX_DISABLE_MOST_OPTIMIZATIONS`` for the processes started in the block, so that a
+    run resumed in another process compiles, and rounds, the same. Both are restored on
+    exit."""
+    prev = jax.config.read("jax_disable_most_optimizations")
+    prev_env = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS")
+    jax.config.update("jax_disable_most_optimizations", not enabled)
+    if subprocesses:
+        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = str(int(not enabled))
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", prev)
+        if subprocesses:
+            if prev_env is None:
+                os.environ.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
+            else:
+                os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = prev_env
+
+
 FULL_PRECISION_ON_CPU = False

@@ -192,19 +192,13 @@ def xla_effort(request):
     """XLA's optimisations mostly off (``jax_disable_most_optimizations``: LLVM at O0, no
     expensive passes) while a test file runs, unless the file is marked ``xla_optimized``
     (see the module doc; ``JAXMDRL_FAST_COMPILE=0`` keeps them on everywhere)."""
+    from jaxmdrl.utils import xla_optimizations
+
     fast = FAST_COMPILE and request.node.get_closest_marker("xla_optimized") is None
-    prev = jax.config.read("jax_disable_most_optimizations")
-    prev_env = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS")
-    jax.config.update("jax_disable_most_optimizations", fast)
     # and in the processes a test starts: a run resumed in a subprocess must compile as the
     # uninterrupted run it is compared with, bit for bit (tests/test_qd.py)
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = str(int(fast))
-    yield fast
-    jax.config.update("jax_disable_most_optimizations", prev)
-    if prev_env is None:
-        os.environ.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
-    else:
-        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = prev_env
+    with xla_optimizations(not fast, subprocesses=True):
+        yield fast
 
 
 @pytest.fixture

@@ -130,12 +130,10 @@ def test_matern_lml_and_gradient_under_jit_match_float64(dim, optimized):
     diagonal for r2 (gp._kernels._scaled_sqdist), the optimised build computed k(x, x) =
     1.002 s2 here (1-D) and a length-scale gradient of -1,728 vs 0.72; with r2 behind an
     optimisation barrier instead, the O0 build returned NaN for both."""
-    prev = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", not optimized)
-    try:
+    from jaxmdrl.utils import xla_optimizations
+
+    with xla_optimizations(optimized):
         _check_matern_lml_and_gradient(dim)
-    finally:
-        jax.config.update("jax_disable_most_optimizations", prev)
 
 
 def _check_matern_lml_and_gradient(dim):

@@ -1,4 +1,5 @@
-"""Every matrix product the GP and CMA-ES trace runs at full float32 precision.
+"""Every matrix product the GP, CMA-ES, the MJX physics, the CVT search and the PG
+estimators trace runs at full float32 precision.
 
 On Ampere-and-later NVIDIA GPUs XLA's default precision runs float32 products in
 TensorFloat-32, which breaks the GP's squared distances and inverse Cholesky factor.
@@ -112,3 +113,50 @@ def test_cpu_programs_are_left_as_they_were(monkeypatch):
     dots, low = _dot_precisions(lambda p, dt, xs: gp.predict(gp.condition(p, dt), xs), params, data, X[:3])
     expected_low = len(dots) if jax.default_backend() == "cpu" else 0
     assert dots and len(low) == expected_low
+
+
+def test_physics_cvt_and_pg_products_are_traced_at_full_precision():
+    """The MJX rollout (the hexapod's, one damage edit: controller table, physics, features),
+    the CVT nearest-centroid search and the FD / eNAC regressions. On an H100 TensorFloat-32
+    moved the shipped map's 5-s distances by up to 5 % and put 13 of 3,000 samples in a
+    farther CVT cell."""
+    from jaxmdrl import qd
+    from jaxmdrl.envs import backends, hexapod
+    from jaxmdrl.methods import pg
+
+    spec = hexapod.rollout_spec(hexapod.HexapodConfig(episode_s=0.05))
+    rollout = backends.mjx_rollout_fn(spec)
+    tables = jax.vmap(hexapod.joint_table)(hexapod.random_genotypes(jax.random.key(0), 2))
+    cvt = qd.cvt_tessellation(jax.random.key(1), 16, 0.0, 1.0, 3, num_samples=64, iterations=1)
+    d = jax.random.normal(jax.random.key(2), (9, 4))
+    cases = {
+        "MJX rollout": (lambda t: rollout(t, hexapod.intact()), tables),
+        "controller table": (jax.vmap(hexapod.joint_table), hexapod.random_genotypes(
+            jax.random.key(3), 2)),
+        "CVT index": (cvt.index, jnp.full((5, 3), 0.3)),
+        "FD regression": (pg.fd_gradient, d, d[:, 0]),
+        "eNAC regression": (pg.enac_gradient, d, d[:, 0]),
+    }
+    for name, (fn, *args) in cases.items():
+        dots, low = _dot_precisions(fn, *args)
+        assert dots, f"{name}: no matrix product traced (the check would be vacuous)"
+        assert not low, f"{name}: {len(low)} of {len(dots)} products below full precision: {low[0]}"
+
+
+def test_tril_inverse_gpu_program_keeps_the_block_gathers_out_of_the_products(monkeypatch):
+    """As traced for a GPU, the block inverse puts its gathers behind optimisation
+    barriers (XLA:GPU aborted the process compiling C = 17 in float64 when they fused into
+    the Triton products), and still equals NumPy's inverse; the CPU program has none."""
+    from jaxmdrl.gp._linalg import tril_inverse
+
+    rng = np.random.default_rng(0)
+    C = 17
+    L = np.linalg.cholesky((lambda a: a @ a.T + C * np.eye(C))(rng.normal(size=(C, C))))
+    assert "optimization_barrier" not in jax.jit(tril_inverse).lower(jnp.asarray(L, jnp.float32)).as_text()
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    jax.clear_caches()
+    program = jax.jit(tril_inverse).lower(jnp.asarray(L, jnp.float32))
+    assert program.as_text().count("optimization_barrier") >= 3   # base blocks + 2 merge levels
+    got = np.asarray(program.compile()(jnp.asarray(L, jnp.float32)), np.float64)
+    ref = np.linalg.inv(L)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=2e-6 * np.abs(ref).max())

@@ -35,6 +35,11 @@ def _as_vector(values, n: int, name: str) -> jax.Array:
 
 @dataclass
 class _PolicyBase:
+    """What the policies share. Each ``apply`` is traced at full float32 precision
+    (``utils.full_precision``): with TensorFloat-32 on an H100 the NN policy ended 5e-4 off
+    its NumPy reference (tests/test_policies.py). Callers use ``apply`` directly, so the
+    decorator sits on each, not on ``__call__``."""
+
     input_dim: int = static_field()
     action_dim: int = static_field(default=1)
     max_u: tuple = static_field(default=(1.0,))
@@ -83,7 +88,7 @@ class NNPolicy(_PolicyBase):
         b2 = params[o:o + a]
         return {"W1": w1, "b1": b1, "W2": w2, "b2": b2}
 
-    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
+    @full_precision
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         """``u [..., A]`` in ``[-max_u, max_u]`` for ``x [..., I]`` and ``params [D]``."""
         p = self.unflatten(params)
@@ -125,7 +130,7 @@ class RBFPolicy(_PolicyBase):
         log_ell = params[o:o + a * i].reshape(a, i)
         return {"C": c, "Y": y, "log_ell": log_ell}
 
-    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
+    @full_precision
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         p = self.unflatten(params)
         z = self._scaled(x)
@@ -158,7 +163,7 @@ class LinearPolicy(_PolicyBase):
         i, a = self.input_dim, self.action_dim
         return {"W": params[:a * i].reshape(a, i), "b": params[a * i:a * i + a]}
 
-    @full_precision  # no TensorFloat-32 on GPUs (tests/test_policies.py against NumPy)
+    @full_precision
     def apply(self, params: jax.Array, x: jax.Array) -> jax.Array:
         p = self.unflatten(params)
         return self._umax() * jnp.clip(self._scaled(x) @ p["W"].T + p["b"], -1.0, 1.0)
