@@ -154,10 +154,32 @@ def work_unit(nodeid: str) -> str:
     return nodeid if path.endswith("test_notebooks.py") else path
 
 
-def _cost(nodeid: str) -> float:
+def _unit_name(nodeid: str) -> str:
     unit = work_unit(nodeid)
-    name = unit.rsplit("[", 1)[1].rstrip("]") if "[" in unit else os.path.basename(unit)
-    return _COST_S.get(name, 20.0)
+    return unit.rsplit("[", 1)[1].rstrip("]") if "[" in unit else os.path.basename(unit)
+
+
+def _cost(nodeid: str) -> float:
+    return _COST_S.get(_unit_name(nodeid), 20.0)
+
+
+_UNIT_TIMES: dict = {}
+
+
+def pytest_runtest_logreport(report):
+    """Sum each unit's setup, call and teardown seconds (in the controlling process, which
+    sees every worker's reports), for ``JAXMDRL_UNIT_TIMES=PATH`` (re-measuring ``_COST_S``)."""
+    name = _unit_name(report.nodeid)
+    _UNIT_TIMES[name] = _UNIT_TIMES.get(name, 0.0) + float(report.duration)
+
+
+def pytest_sessionfinish(session):
+    path = os.environ.get("JAXMDRL_UNIT_TIMES")
+    if path and not hasattr(session.config, "workerinput"):
+        import json
+
+        with open(path, "w") as fh:
+            json.dump(dict(sorted(_UNIT_TIMES.items(), key=lambda kv: -kv[1])), fh, indent=1)
 
 
 def pytest_collection_modifyitems(config, items):
