@@ -129,21 +129,22 @@ from jaxmdrl.utils import quiet_import_mjx  # noqa: E402
 quiet_import_mjx()
 
 
-# Seconds each unit of work (a test file; each notebook on its own) took on the 2-core CI
-# machine, cold cache, two workers (2026-12-21, with ``xla_effort``). The workers take the
-# longest units first (longest-processing-time-first scheduling), so that no long file is
-# left to run alone at the end, and each notebook comes after the test file whose compiled
-# programs it reuses from the shared compilation cache. A unit missing here counts as 20 s.
+# Seconds each unit of work (a test file; each notebook on its own) took in one cold run on
+# the 2-core CI machine, two workers (fresh clone of 2f8b73d + 1, 2026-12-21: 237 passed in
+# 901 s; ``JAXMDRL_UNIT_TIMES=PATH`` writes them). The workers take the longest units first
+# (longest-processing-time-first scheduling), so that no long file is left to run alone at
+# the end, and each notebook comes after the test file whose compiled programs it reuses
+# from the shared compilation cache. A unit missing here counts as 20 s.
 _COST_S = {
-    "test_cmaes.py": 243, "test_bo.py": 225, "test_discrepancy_hexapod.py": 221,
-    "test_blackdrops.py": 195, "test_gp.py": 179, "test_qd.py": 170,
-    "test_discrepancy.py": 177, "test_x64_subset.py": 116, "test_rte.py": 115,
-    "test_ite.py": 115, "test_hexapod.py": 115, "test_rte_hexapod.py": 74,
-    "test_replicates.py": 69, "test_cartpole_pendubot.py": 62, "gp_bo.ipynb": 58,
-    "qd.ipynb": 48, "test_mcts.py": 46, "test_parallel.py": 42, "ite.ipynb": 42,
-    "test_pgella.py": 39, "test_pytrees.py": 35, "rte.ipynb": 32, "blackdrops.ipynb": 30,
-    "cmaes.ipynb": 26, "test_cli.py": 22, "test_pgella_envs.py": 22,
-    "discrepancy.ipynb": 21, "pgella.ipynb": 20,
+    "test_bo.py": 186, "test_cmaes.py": 178, "test_discrepancy_hexapod.py": 159,
+    "test_blackdrops.py": 153, "test_qd.py": 129, "test_gp.py": 109, "test_rte.py": 89,
+    "test_discrepancy.py": 88, "test_x64_subset.py": 79, "test_hexapod.py": 73,
+    "test_ite.py": 70, "test_rte_hexapod.py": 52, "test_replicates.py": 39,
+    "test_cartpole_pendubot.py": 31, "gp_bo.ipynb": 31, "test_mcts.py": 29,
+    "ite.ipynb": 28, "test_parallel.py": 28, "qd.ipynb": 24, "blackdrops.ipynb": 22,
+    "test_pgella.py": 22, "cmaes.ipynb": 20, "rte.ipynb": 19, "test_pgella_envs.py": 17,
+    "test_pytrees.py": 17, "test_cli.py": 15, "test_gp_precision.py": 15,
+    "pgella.ipynb": 14, "discrepancy.ipynb": 13, "test_pg.py": 12, "test_policies.py": 9,
 }
 
 
