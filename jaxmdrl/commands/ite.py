@@ -1,9 +1,11 @@
 """``jaxmdrl ite``: damage recovery with Intelligent Trial and Error on a MAP-Elites map.
 
 For each damage, the whole map is first evaluated on the damaged robot (the oracle: the
-best any gait of the map can do; cached next to the map), then IT&E adapts from the map
-with ``--seeds`` replicates per damage, all damages x seeds in one vmapped, jitted call
-whose trials read the damaged robot's (deterministic) outcome of the gait tried.
+best any gait of the map can do; cached next to the map, per backend; the shipped map's
+native tables ship with the package, its others go to ``~/.cache/jaxmdrl``), then IT&E
+adapts from the map with ``--seeds`` replicates per damage, all damages x seeds in one
+vmapped, jitted call whose trials read the damaged robot's (deterministic) outcome of the
+gait tried.
 """
 
 from __future__ import annotations
@@ -86,8 +88,9 @@ def add_arguments(p) -> None:
                    help="relative sd of multiplicative noise on each measured distance "
                         "(what makes the seeds differ: the simulator is deterministic)")
     p.add_argument("--oracle-cache", default=None,
-                   help="cache of the damaged robot's evaluation of the whole map (default: "
-                        "MAP.oracle.npz, or the shipped cache for the shipped map)")
+                   help="cache of the damaged robot's evaluation of the whole map, one table "
+                        "per backend (default: MAP.oracle.npz; for the shipped map, the "
+                        "shipped native tables, then ~/.cache/jaxmdrl/hexapod_oracle.npz)")
     p.add_argument("--json", default=None, help="write the results (CONTRACTS.md)")
 
 
