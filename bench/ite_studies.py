@@ -81,14 +81,18 @@ def sensitivity(kp: float, kv: float) -> str:
 
 
 def _oracle_table(map_path: str):
-    """The map's native oracle tables ``{"oracle/leg-k": [C]}`` (``X_map.npz`` ->
-    ``X_oracle.npz``, as the shipped map has), or None."""
+    """The map's native oracle tables ``{"leg-k": [C]}`` (``X_map.npz`` -> ``X_oracle.npz``,
+    as the shipped map has, read by ``ite.load_oracle_cache``), or None."""
+    from jaxmdrl import qd
+    from jaxmdrl.methods import ite
+
     table = map_path.replace("_map.npz", "_oracle.npz")
-    if not os.path.exists(table) or table == map_path:
+    if table == map_path:
         return None
-    with np.load(table) as f:  # both layouts: oracle/<damage> and oracle/<backend>/<damage>
-        return {k.replace("oracle/native/", "oracle/"): f[k] for k in f.files
-                if k.startswith("oracle/") and (k.count("/") == 1 or "/native/" in k)}
+    state, meta, _ = qd.load_archive(map_path)
+    tables = ite.load_oracle_cache(table, state.archive, "native",
+                                   float(meta.get("episode_s", 5.0)))
+    return tables or None
 
 
 def oracle_robustness(map_path: str, top: int = 30) -> None:
@@ -100,7 +104,7 @@ def oracle_robustness(map_path: str, top: int = 30) -> None:
     for leg in range(hexapod.N_LEGS):
         name = f"leg-{leg}"
         if oracle is not None:
-            dist = oracle[f"oracle/{name}"][filled]
+            dist = oracle[name][filled]
         else:
             dist = np.asarray(hexapod.evaluate_outcome(m["genotypes"][filled], name,
                                                        backend="native").forward)
@@ -134,7 +138,7 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
     oracle = _oracle_table(map_path)
     if oracle is not None:
         for leg in range(hexapod.N_LEGS):
-            dist = oracle[f"oracle/leg-{leg}"][order]
+            dist = oracle[f"leg-{leg}"][order]
             groups[f"leg-{leg} band"] = order[dist >= 0.9 * dist.max()]
     spec = hexapod.rollout_spec()          # the model and start state of every evaluation
     model, (qpos0, qvel0) = spec.model, spec.initial_state()

@@ -151,7 +151,8 @@ def test_tril_inverse_gpu_program_keeps_the_block_gathers_out_of_the_products(mo
 
     rng = np.random.default_rng(0)
     C = 17
-    L = np.linalg.cholesky((lambda a: a @ a.T + C * np.eye(C))(rng.normal(size=(C, C))))
+    A = rng.normal(size=(C, C))
+    L = np.linalg.cholesky(A @ A.T + C * np.eye(C))
     assert "optimization_barrier" not in jax.jit(tril_inverse).lower(jnp.asarray(L, jnp.float32)).as_text()
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     jax.clear_caches()

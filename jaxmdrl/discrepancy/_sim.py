@@ -49,8 +49,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy._effects import Library
-from jaxmdrl.utils import full_precision
-from jaxmdrl.utils import hlo_linalg_lowering  # noqa: F401  (also used as _sim.hlo_linalg_lowering)
+from jaxmdrl.utils import full_precision, hlo_linalg_lowering
 
 
 _FRICTION = "stick"
