@@ -146,11 +146,13 @@ def test_bo_step_compiles_once():
 
 
 # --------------------------------------------------------------------------- convergence
-def test_vmapped_refit_equals_each_replicate_refitted_alone():
+def test_vmapped_refit_equals_each_replicate_refitted_alone(x64):
     """bo_tell's hyper-parameter refit under vmap (replicates one after another on a CPU,
     see bo._loop._refit) gives each replicate the fit it gets alone: with replicate
     states batched, and with one state refitted from a batch of keys (the unbatched
-    state broadcast)."""
+    state broadcast). In float64: on a GPU the vmapped L-BFGS runs batched kernels whose
+    float32 rounding differs from the unbatched ones, and 30 steps on a flat likelihood
+    grow that to 2.4 % of a length-scale; in float64 it stays far below the tolerance."""
     dim = 2
     space = bo.Box(jnp.zeros(dim), jnp.ones(dim))
     params = gp.init_params(gp.Matern52ARD.create(dim, lengthscale=0.3), gp.DataMean(), 1,

@@ -689,11 +689,21 @@ def test_cma_me_restarts_and_bad_config():
 def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
     """CMA-ME through run_map_elites: stopped by SIGTERM after two chunks and resumed
     (emitters restored from the checkpoint), it ends with exactly the archive and emitters
-    of an uninterrupted run; the host-evaluation path (native simulators) gives the same."""
+    of an uninterrupted run; the host-evaluation path (native simulators) gives the same,
+    bit for bit. The task computes each output in one correctly rounded operation (no sum,
+    nothing XLA could contract into an FMA), so evaluating it eagerly outside the compiled
+    step cannot change a bit on any backend. With ``qd.arm`` (cos, sin, cumulative sums) the
+    two paths round differently in the last bit, and 40 CMA iterations grow that to 2e-5
+    on a GPU."""
+
+    def task(g):
+        return (-jnp.abs(g[..., 2] - g[..., 3]), jnp.clip(g[..., :2], 0.0, 1.0),
+                jnp.ones(g.shape[:-1], bool))
+
     tess = qd.grid_tessellation((10, 10), 0.0, 1.0)
     config = qd.CMAMEConfig(num_emitters=3, emitter_batch=8, sigma0=0.2)
     init = qd.cma_me_init(tess, jnp.full(6, 0.5), config)
-    run = lambda path, **kw: qd.run_map_elites(jax.random.key(43), init, config, qd.arm, 40,  # noqa
+    run = lambda path, **kw: qd.run_map_elites(jax.random.key(43), init, config, task, 40,  # noqa
                                                chunk=10, checkpoint=str(path), progress=False,
                                                **kw)
     fresh = run(tmp_path / "a.npz")
@@ -706,15 +716,14 @@ def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
     assert part.interrupted and int(part.state.iteration) == 20
     resumed = run(tmp_path / "b.npz", resume=True)
     host = qd.run_map_elites(jax.random.key(43), init, config,
-                             lambda g: tuple(np.asarray(a) for a in qd.arm(g)), 40, chunk=10,
+                             lambda g: tuple(np.asarray(a) for a in task(g)), 40, chunk=10,
                              checkpoint=str(tmp_path / "c.npz"), progress=False,
                              host_evaluate=True)
     for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(resumed.state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(fresh.metrics["qd_score"], resumed.metrics["qd_score"])
-    # the arm evaluated outside jit rounds differently in the last bit (another fusion)
     for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(host.state)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(fresh.state.restarts.sum()) > 0  # the emitters' restarts were exercised too
     with pytest.raises(ValueError, match="cma_me_init"):
         qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 6), config, qd.arm, 2,

@@ -73,4 +73,7 @@ def test_rte_beats_no_learning_with_a_leg_removed(hexapod_run):
     means = jax.jit(jax.vmap(lambda model: rte.predict_repertoire(model, rep)[0]))(rte_s.gp)
     xy = np.asarray(means)[..., :2] * cfg.outcome_scale
     gp_err = np.linalg.norm(xy - truth[None, :, :2], axis=-1).mean(1)
-    assert np.all(gp_err < 0.85 * prior_err)
+    distinct = [len(set(c[c >= 0].tolist())) for c in np.asarray(rte_s.chosen)]
+    assert np.all(gp_err < 0.85 * prior_err), (
+        f"GP error {np.round(gp_err, 4)} vs the repertoire's {prior_err:.4f}; actions "
+        f"{np.asarray(rte_s.t)}, distinct gaits {distinct}, crashed {np.asarray(rte_s.crashed)}")
