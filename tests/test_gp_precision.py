@@ -153,6 +153,8 @@ def test_tril_inverse_gpu_program_keeps_the_block_gathers_out_of_the_products(mo
     C = 17
     A = rng.normal(size=(C, C))
     L = np.linalg.cholesky(A @ A.T + C * np.eye(C))
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")  # the program run on a CPU
+    jax.clear_caches()
     assert "optimization_barrier" not in jax.jit(tril_inverse).lower(jnp.asarray(L, jnp.float32)).as_text()
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     jax.clear_caches()

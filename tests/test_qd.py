@@ -689,12 +689,13 @@ def test_cma_me_restarts_and_bad_config():
 def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
     """CMA-ME through run_map_elites: stopped by SIGTERM after two chunks and resumed
     (emitters restored from the checkpoint), it ends with exactly the archive and emitters
-    of an uninterrupted run; the host-evaluation path (native simulators) gives the same,
-    bit for bit. The task computes each output in one correctly rounded operation (no sum,
-    nothing XLA could contract into an FMA), so evaluating it eagerly outside the compiled
-    step cannot change a bit on any backend. With ``qd.arm`` (cos, sin, cumulative sums) the
-    two paths round differently in the last bit, and 40 CMA iterations grow that to 2e-5
-    on a GPU."""
+    of an uninterrupted run; the host-evaluation path (native simulators) gives the same.
+    The task computes each output in one correctly rounded operation (no sum, nothing XLA
+    could contract into an FMA), so on a CPU evaluating it eagerly outside the compiled step
+    changes no bit and the two paths agree bit for bit. On a GPU the host path's separate
+    ask and tell programs and the chunk's scan sum in other orders: they agree to float32
+    rounding grown over 40 CMA iterations (1.6e-5 at most on an H100), with the same cells
+    filled."""
 
     def task(g):
         return (-jnp.abs(g[..., 2] - g[..., 3]), jnp.clip(g[..., :2], 0.0, 1.0),
@@ -722,8 +723,13 @@ def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
     for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(resumed.state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(fresh.metrics["qd_score"], resumed.metrics["qd_score"])
+    np.testing.assert_array_equal(fresh.state.archive.filled, host.state.archive.filled)
+    exact = jax.default_backend() == "cpu"
     for a, b in zip(jax.tree.leaves(fresh.state), jax.tree.leaves(host.state)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        if exact:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        else:
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4)
     assert int(fresh.state.restarts.sum()) > 0  # the emitters' restarts were exercised too
     with pytest.raises(ValueError, match="cma_me_init"):
         qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 6), config, qd.arm, 2,
