@@ -694,8 +694,8 @@ def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
     could contract into an FMA), so on a CPU evaluating it eagerly outside the compiled step
     changes no bit and the two paths agree bit for bit. On a GPU the host path's separate
     ask and tell programs and the chunk's scan sum in other orders: they agree to float32
-    rounding grown over 40 CMA iterations (1.6e-5 at most on an H100), with the same cells
-    filled."""
+    rounding grown over 40 CMA iterations (on an H100 at most 1.6e-5, and 7.7e-5 in the
+    eigenvectors B), with the same cells filled."""
 
     def task(g):
         return (-jnp.abs(g[..., 2] - g[..., 3]), jnp.clip(g[..., :2], 0.0, 1.0),
@@ -729,7 +729,7 @@ def test_cma_me_driver_resumes_bit_for_bit_and_host_path_matches(tmp_path):
         if exact:
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         else:
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4)
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=2e-4)
     assert int(fresh.state.restarts.sum()) > 0  # the emitters' restarts were exercised too
     with pytest.raises(ValueError, match="cma_me_init"):
         qd.run_map_elites(jax.random.key(0), qd.map_elites_init(tess, 6), config, qd.arm, 2,

@@ -67,10 +67,10 @@ def test_rte_beats_no_learning_with_a_leg_removed(hexapod_run):
     # The GP-corrected repertoire predicts the damaged robot better than the repertoire:
     # every replicate on the gaits it executed (it learns what it saw), and the median
     # replicate over every gait. Not every replicate over every gait: the correction
-    # extrapolates to the gaits the replicate did not try, and 2 of 56 replicates made the
-    # prediction worse there (keys 0-5 on a CPU and key 0 on an H100: tried-gait error
-    # 0.26-0.63 of the repertoire's, median all-gait error 0.65-0.69 of it; those two
-    # replicates' all-gait errors are 0.92 and 0.99 of it).
+    # extrapolates to the gaits the replicate did not try, and 3 of 72 replicates made the
+    # prediction worse there (keys 0-5 on a CPU and 0-2 on an H100: tried-gait error
+    # 0.26-0.63 of the repertoire's, median all-gait error 0.65-0.69 of it; the worst
+    # replicates' all-gait errors 0.92 and 0.99 of it).
     o = hexapod.evaluate_outcome(np.asarray(rep.genotypes), DAMAGE, backend="native",
                                  episode_s=3.0)
     truth = np.asarray(o.xy)
