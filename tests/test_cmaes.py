@@ -231,8 +231,9 @@ def test_ipop_rastrigin_within_1p5x_of_pycma():
     optimum (f < 1e-8) and the expected running time (COCO's ERT: evaluations over
     successes, here the mean) is within 1.5x of pycma's IPOP. Not the median: each restart
     doubles the population, so the evaluations a run needs fall in clusters, one per number
-    of restarts (about 37k, 61k and 94k here), and the median of 5 seeds jumps between them (on an H100 ours drew three seeds
-    from the first cluster: median 39k against pycma's 60k, means 51k and 62k)."""
+    of restarts (about 37k, 61k and 94k here), and the median of 5 seeds jumps between
+    them (on an H100 ours drew three seeds from the first cluster: median 39k against
+    pycma's 60k, means 51k and 62k)."""
     _, ours_all = _ours_evals("rastrigin", 10, restarts="ipop")
     _, peer_all = _pycma_median("rastrigin", 10)
     assert np.all(np.isfinite(ours_all)), ours_all
