@@ -133,7 +133,10 @@ def run(args) -> int:
             tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s,
                                          physics=meta.get("physics", "default"))
         try:
-            ite.save_oracle_cache(cache, archive, tables, backend, episode_s)
+            # only the new tables: the cache merges them with what it holds, and the
+            # shipped native tables stay in the package, not copied to the user's cache
+            ite.save_oracle_cache(cache, archive, {d: tables[d] for d in missing}, backend,
+                                  episode_s)
         except OSError as e:  # a read-only folder: run on, the tables are in memory
             print(f"note: the oracle tables were not cached ({e}); pass --oracle-cache PATH "
                   "to keep them", flush=True)

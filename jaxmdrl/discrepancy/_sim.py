@@ -235,6 +235,7 @@ class Simulator:
 
         tk = (jnp.arange(L + H + 1) - L) * dtf  # knots of the control integral
 
+        @full_precision  # the whole replay: no TensorFloat-32 physics on GPUs
         def one(theta, mm, delay, dz, sat, fric, eps, qpos0, qvel0, uwin):
             # U(t) = integral of the zero-order-hold command from t_0 = -L dt
             U = jnp.concatenate([jnp.zeros((1, nu)), jnp.cumsum(uwin * dtf, axis=0)], axis=0)
@@ -262,7 +263,7 @@ class Simulator:
                     stop = mdiag * vfree / h
                     frc = -jnp.sign(stop) * jnp.minimum(jnp.abs(stop), fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
-                return full_precision(mjx.step)(mm, d), None  # no TF32 on GPUs
+                return mjx.step(mm, d), None
 
             def sample(d, k):
                 taus = k * dtf + jnp.arange(n_sub) * h
