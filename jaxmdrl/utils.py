@@ -248,6 +248,20 @@ def hlo_linalg_lowering():
         table.update(saved)
 
 
+def file_figure(nrows: int = 1, ncols: int = 1, **subplots_kw: Any):
+    """``(figure, axes)`` for a plot that is only written to a file (``fig.savefig``).
+
+    Made without ``pyplot``: nothing picks a backend or registers the figure, so a library
+    call that writes a plot leaves the caller's matplotlib as it was. ``matplotlib.use("Agg")``
+    here had switched a notebook's inline backend off, and every later cell's plots were
+    silently lost. ``subplots_kw`` go to ``Figure.subplots``, except ``figsize``.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=subplots_kw.pop("figsize", None))
+    return fig, fig.subplots(nrows, ncols, **subplots_kw)
+
+
 def full_precision(fn):
     """Trace ``fn`` with every matrix product at full float32 precision.
 

@@ -238,3 +238,15 @@ def x64():
     """Run the test body with 64-bit floats (for float64 reference comparisons)."""
     with jax.enable_x64(True):
         yield
+
+
+@pytest.fixture
+def svg_backend():
+    """The caller's matplotlib on the "svg" backend (as a notebook is on its inline one), so
+    a test can check that a library call writing a plot file leaves the backend alone."""
+    import matplotlib
+
+    prev = matplotlib.get_backend()
+    matplotlib.use("svg")
+    yield
+    matplotlib.use(prev)

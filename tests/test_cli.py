@@ -69,3 +69,36 @@ def test_an_orphan_compiled_program_no_longer_stops_the_suite_cache_from_writing
     assert not (tmp_path / "orphan-cache").exists()
     cache.put("new", b"a third program")
     assert cache.get("new") == b"a third program" and cache.get("kept") == b"program"
+
+
+def test_plot_files_are_drawn_without_changing_the_callers_matplotlib(tmp_path, svg_backend):
+    """The library's plot writers (Black-DROPS rewards, PG-ELLA figures, RTE paths) draw on
+    figures of their own: the caller's backend stays (it had been switched to Agg, which
+    silenced a notebook's inline plots from then on), pyplot holds no figure, and each
+    file is the PNG of the stated size."""
+    from types import SimpleNamespace
+
+    import matplotlib
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from jaxmdrl.commands import pgella, rte
+    from jaxmdrl.methods import blackdrops
+
+    s = {"interaction_s": [3.0, 6.0, 9.0], "reward_per_episode_median": [1.0, 4.0, 9.0],
+         "reward_per_episode_q25": [0.5, 3.0, 8.0], "reward_per_episode_q75": [1.5, 5.0, 9.5]}
+    blackdrops.plot_rewards({"ours": s}, str(tmp_path / "bd.png"), title="t")
+    curves = np.cumsum(np.ones((2, 3, 5)), -1)           # (trials, robots, iterations)
+    figs = pgella.save_figures({"model": "unicycle"},
+                               SimpleNamespace(pg_curve=curves, pgella_curve=curves + 1.0),
+                               str(tmp_path / "figs"))
+    world = SimpleNamespace(boxes=np.array([[0.0, 0.0, 0.1, 0.2]]), goal_radius=0.1,
+                            low=np.array([-1.0, -1.0]), high=np.array([1.0, 1.0]))
+    st = SimpleNamespace(goals=np.array([[[0.5, 0.5], [-0.5, 0.5]]]),
+                         reached=np.array([[True, False]]), t=np.array([2]),
+                         path=np.array([[[0.0, -0.5], [0.3, 0.0], [0.5, 0.5], [0.0, 0.0]]]))
+    rte.plot_paths(str(tmp_path / "rte.png"), world, [st, st], ["a", "b"])
+    assert matplotlib.get_backend() == "svg" and plt.get_fignums() == []
+    sizes = [plt.imread(p).shape[:2] for p in [str(tmp_path / "bd.png"), *figs,
+                                               str(tmp_path / "rte.png")]]
+    assert sizes == [(480, 720), (480, 720), (480, 720), (462, 924)]  # inches x dpi

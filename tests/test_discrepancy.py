@@ -421,7 +421,7 @@ def test_pendubot_hidden_effect_is_named():
     _check_explained(res.report, [effect])
 
 
-def test_cli_end_to_end(tmp_path):
+def test_cli_end_to_end(tmp_path, svg_backend):
     out = tmp_path / "out"
     code = cli_main(["discrepancy", "--model", CARTPOLE, "--synthesize",
                      "actuator_saturation:actuator:force=5", "--trajectories", "14", "--steps", "160",
@@ -438,6 +438,13 @@ def test_cli_end_to_end(tmp_path):
                                                                rep["effects"][0]["value"]])
     assert (out / "trajectories.png").stat().st_size > 1000
     assert (out / "residual_vs_regressor.png").stat().st_size > 1000
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    # the plots were drawn without switching the caller's backend (a notebook's inline one)
+    assert matplotlib.get_backend() == "svg" and plt.get_fignums() == []
+    # 12 x 2.2 in per dof (slider, hinge) at 90 dpi
+    assert plt.imread(str(out / "trajectories.png")).shape[:2] == (396, 1080)
     # the data the command generated reloads and matches the model
     dc.load_measured(str(out / "synthetic.npz"), m2)
     summ = json.loads((tmp_path / "s.json").read_text())

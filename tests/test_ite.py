@@ -233,7 +233,7 @@ def test_oracle_cache_keeps_each_backends_tables_and_never_writes_into_the_packa
     assert oracle_cache_paths("m.npz", "c.npz") == (["c.npz"], "c.npz")
 
 
-def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch):
+def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch, svg_backend):
     """Issue 4's setting, through ``jaxmdrl ite``: the 6 single-leg removals x 10 seeds,
     5 % measurement noise per trial, medians over seeds.
 
@@ -301,6 +301,12 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
     assert cli_main(["demo", "--damage", "leg-2", "--plot", str(plot)]) == 0
     text = capsys.readouterr().out
     assert "IT&E stopped after" in text and plot.stat().st_size > 10_000
+    # ... without touching the caller's matplotlib (a notebook's inline plots)
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    assert matplotlib.get_backend() == "svg" and plt.get_fignums() == []
+    assert plt.imread(str(plot)).shape[:2] == (432, 720)   # 6 x 3.6 in at 120 dpi
     assert cli_main(["ite", "--damage", "leg-9", "--seeds", "1"]) == 2  # one-line usage error
 
 

@@ -85,13 +85,10 @@ def run(args) -> int:
 
 
 def _plot(path, rows, baseline, oracle, intact, damage, episode_s):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from jaxmdrl.utils import file_figure
 
     t = [r[0] for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = file_figure(figsize=(6, 3.6))
     ax.plot(t, [r[2] / episode_s for r in rows], "o", label="trial")
     ax.step(t, [r[3] / episode_s for r in rows], where="post", label="best so far (IT&E)")
     ax.axhline(baseline / episode_s, color="C3", ls="--", label="intact best gait, damaged")
@@ -104,4 +101,3 @@ def _plot(path, rows, baseline, oracle, intact, damage, episode_s):
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

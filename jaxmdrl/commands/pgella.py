@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmdrl.replicates import run_replicates
-from jaxmdrl.utils import (UsageError, check, device_description, save_npz_atomic,
-                           write_json_atomic)
+from jaxmdrl.utils import (UsageError, check, device_description, file_figure,
+                           save_npz_atomic, write_json_atomic)
 
 NAME = "pgella"
 HELP = "Lifelong PG (PG-ELLA) vs PG on a fleet of robots with angular-velocity disturbances."
@@ -201,11 +201,6 @@ def _validate(args) -> None:
 
 def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     """The two figures of the seed (Fig. 3: learning curves; Fig. 4: change in reward)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     model = summary["model"]
     os.makedirs(fig_dir, exist_ok=True)
     pg_t = np.asarray(res.pg_curve, np.float64).mean(1)        # (trials, iterations)
@@ -214,7 +209,7 @@ def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     el_c = np.asarray(res.pgella_curve, np.float64).reshape(pg_c.shape)
     it = np.arange(pg_c.shape[1])
     paths = []
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = file_figure(figsize=(6, 4))
     for c, name, col in ((pg_t, "PG (FD)", "tab:blue"), (el_t, "PG-ELLA", "tab:red")):
         ax.plot(it, c.mean(0), color=col, label=name)
         if c.shape[0] > 1:   # spread: min-max of the per-trial means
@@ -227,7 +222,7 @@ def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     diff = el_c - pg_c
     m = diff.mean(0)
     half = 1.96 * diff.std(0, ddof=1) / np.sqrt(diff.shape[0])
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = file_figure(figsize=(6, 4))
     ax.plot(it, m, color="tab:green", label="PG-ELLA - PG")
     ax.fill_between(it, m - half, m + half, color="tab:green", alpha=0.2, label="95 % interval")
     ax.axhline(0.0, color="k", lw=0.8)
@@ -238,14 +233,10 @@ def save_figures(summary: dict, res, fig_dir: str) -> list[str]:
     return paths
 
 
-
 def _save(fig, ax, path: str) -> str:
-    import matplotlib.pyplot as plt
-
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from jaxmdrl.utils import check, device_description, write_json_atomic
+from jaxmdrl.utils import check, device_description, file_figure, write_json_atomic
 
 NAME = "rte"
 HELP = "RTE: GP-corrected repertoire + MCTS on a damaged robot, vs no-learning and greedy"
@@ -210,13 +210,9 @@ def run(args) -> int:
 
 def plot_paths(path: str, world, states, names, replicate: int = 0):
     """One panel per method: the arena, the goals and the executed path of a replicate."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Rectangle
 
-    fig, axes = plt.subplots(1, len(states), figsize=(4.2 * len(states), 4.2))
+    fig, axes = file_figure(1, len(states), figsize=(4.2 * len(states), 4.2))
     axes = np.atleast_1d(axes)
     boxes = np.asarray(world.boxes)
     for ax, st, name in zip(axes, states, names):
@@ -237,4 +233,3 @@ def plot_paths(path: str, world, states, names, replicate: int = 0):
         ax.set_aspect("equal")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy import _data, _effects
-from jaxmdrl.utils import write_json_atomic
+from jaxmdrl.utils import file_figure, write_json_atomic
 
 
 def corrected_mjcf(model_path: str, m: mujoco.MjModel, effects: list[dict]) -> str:
@@ -60,11 +60,6 @@ def _traj_chunk(res, meas, n):
 def plot_trajectories(res, meas, theta_corr, path: str, traj: int | None = None) -> str:
     """Measured vs simulated (nominal) vs corrected H-step replays along one held-out
     trajectory, one panel per dof (positions)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     m = res.extras["sim"].m
     n = int(res.extras["held"][0] if traj is None else traj)
     ch, dev = _traj_chunk(res, meas, n)
@@ -76,7 +71,7 @@ def plot_trajectories(res, meas, theta_corr, path: str, traj: int | None = None)
     cols = [(j, int(m.jnt_qposadr[j])) for j in range(m.njnt)
             if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))]
     cols = cols[:6] if cols else [(0, 0)]
-    fig, axes = plt.subplots(len(cols), 2, figsize=(12, 2.2 * len(cols)), sharex=True, squeeze=False)
+    fig, axes = file_figure(len(cols), 2, figsize=(12, 2.2 * len(cols)), sharex=True, squeeze=False)
     msk = ch["mask"] > 0
     H = qp0.shape[1]
     for row, (j, qa) in enumerate(cols):
@@ -100,7 +95,6 @@ def plot_trajectories(res, meas, theta_corr, path: str, traj: int | None = None)
     axes[-1, 1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return path
 
 
@@ -123,11 +117,6 @@ def _regressor(name, meas, starts, dof, act, hinge_qadr):
 def plot_residuals(res, meas, theta_corr, effects: list[dict], path: str) -> str:
     """One-step acceleration residual on each effect's dof against the regressor that
     identified it, before (nominal) and after the correction."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     sim = res.extras["sim"]
     m = sim.m
     w = res.extras["w"]
@@ -143,7 +132,7 @@ def plot_residuals(res, meas, theta_corr, effects: list[dict], path: str) -> str
     ar0, ar1, st = np.concatenate(ar0), np.concatenate(ar1), np.concatenate(st)
     names = _effects.dof_names(m)
     items = effects or [{"name": "viscous_damping", "target": "", "value": 0.0}]
-    fig, axes = plt.subplots(1, len(items), figsize=(4.5 * len(items), 3.5), squeeze=False)
+    fig, axes = file_figure(1, len(items), figsize=(4.5 * len(items), 3.5), squeeze=False)
     for ax, e in zip(axes[0], items):
         try:
             c = res.lib.find(e["name"], e["target"])
@@ -166,7 +155,6 @@ def plot_residuals(res, meas, theta_corr, effects: list[dict], path: str) -> str
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return path
 
 

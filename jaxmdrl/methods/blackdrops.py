@@ -47,7 +47,7 @@ import optax
 from jaxmdrl import cmaes, gp
 from jaxmdrl.envs._episodic import Episode, EpisodicTask
 from jaxmdrl.policies import NNPolicy, make_policy
-from jaxmdrl.utils import check, dataclass, field, static_field
+from jaxmdrl.utils import check, dataclass, field, file_figure, static_field
 
 PRIORS = ("none", "fixed", "gpmi", "mi")
 
@@ -750,12 +750,7 @@ def summarise(config: BlackDropsConfig, records: EpisodeRecord, timings=None) ->
 def plot_rewards(summaries: dict, path: str, title: str = "") -> None:
     """Reward against interaction time, median and quartiles over replicates (one curve
     per entry of ``summaries``: label -> summary dict), as in the reference's figures."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = file_figure(figsize=(6, 4))
     for label, s in summaries.items():
         t = s["interaction_s"]
         ax.plot(t, s["reward_per_episode_median"], marker="o", label=label)
@@ -767,4 +762,3 @@ def plot_rewards(summaries: dict, path: str, title: str = "") -> None:
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
