@@ -102,3 +102,24 @@ def test_plot_files_are_drawn_without_changing_the_callers_matplotlib(tmp_path, 
     sizes = [plt.imread(p).shape[:2] for p in [str(tmp_path / "bd.png"), *figs,
                                                str(tmp_path / "rte.png")]]
     assert sizes == [(480, 720), (480, 720), (480, 720), (462, 924)]  # inches x dpi
+
+
+def test_mjx_imports_quietly_where_stdout_is_a_python_object():
+    """A notebook kernel's stdout is a Python object, not file descriptor 1: importing MJX
+    through jaxmdrl (here through the discrepancy workflow, which imports no env) prints
+    nothing into it. Re-running MJX's own import of its optional warp backend, unguarded,
+    shows the line that is kept out."""
+    code = ("import io, sys, importlib\n"
+            "guarded, bare = io.StringIO(), io.StringIO()\n"
+            "sys.stdout = guarded\n"
+            "from jaxmdrl.discrepancy import _sim\n"
+            "_sim._mjx()\n"
+            "import mujoco.mjx.warp\n"
+            "sys.stdout = bare\n"
+            "importlib.reload(mujoco.mjx.warp)\n"
+            "sys.stdout = sys.__stdout__\n"
+            "print(repr((guarded.getvalue(), bare.getvalue())))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, check=True)
+    guarded, bare = eval(proc.stdout.strip().splitlines()[-1])
+    assert guarded == "" and "Failed to import warp" in bare, (guarded, bare)

@@ -49,27 +49,16 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy._effects import Library
-from jaxmdrl.utils import full_precision, hlo_linalg_lowering
+from jaxmdrl.utils import full_precision, hlo_linalg_lowering, quiet_import_mjx
 
 
 _FRICTION = "stick"
 
 
 def _mjx():
-    import os
-    import sys
-
-    # mujoco.mjx prints a harmless "Failed to import warp" line; keep stdout clean.
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as devnull:
-            sys.stdout.flush()
-            os.dup2(devnull.fileno(), 1)
-            from mujoco import mjx  # noqa: PLC0415
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-    return mjx
+    # without its "Failed to import warp" line, also where stdout is a Python object (a
+    # notebook's kernel), which a redirect of file descriptor 1 did not reach
+    return quiet_import_mjx()
 
 
 
