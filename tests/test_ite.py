@@ -310,6 +310,28 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
     assert cli_main(["ite", "--damage", "leg-9", "--seeds", "1"]) == 2  # one-line usage error
 
 
+def test_map_elites_command_extends_a_finished_map_as_one_run(tmp_path, capsys):
+    """--resume with a larger --evals: the map of one run with that budget, bit for bit
+    (native MuJoCo is deterministic); another seed or a smaller budget is refused."""
+    base = ["map-elites", "--task", "hexapod-duty", "--batch", "24", "--chunk", "1",
+            "--backend", "native", "--no-progress"]
+    one, ext = str(tmp_path / "one.npz"), str(tmp_path / "ext.npz")
+    assert cli_main(base + ["--evals", "72", "--out", one]) == 0
+    assert cli_main(base + ["--evals", "48", "--out", ext]) == 0
+    assert cli_main(base + ["--evals", "72", "--out", ext, "--resume"]) == 0
+    (a, _, _), (b, meta, _) = qd.load_archive(one), qd.load_archive(ext)
+    for name in ("genotypes", "fitness", "descriptors"):
+        np.testing.assert_array_equal(np.asarray(getattr(a.archive, name)),
+                                      np.asarray(getattr(b.archive, name)))
+    assert int(b.evals) == 72 and meta["driver"]["iterations_asked"] == [2, 3]
+    assert len(meta["earlier_commands"]) == 1
+    capsys.readouterr()
+    assert cli_main(base + ["--evals", "96", "--out", ext, "--resume", "--seed", "1"]) == 2
+    assert cli_main(base + ["--evals", "48", "--out", ext, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "seed=0" in err and "already holds 3 iterations (72 evaluations)" in err
+
+
 def test_map_elites_command_writes_a_consistent_map(tmp_path, capsys):
     out, js = tmp_path / "map.npz", tmp_path / "map.json"
     assert cli_main(["map-elites", "--task", "hexapod-duty", "--evals", "48", "--batch", "24",

@@ -466,6 +466,41 @@ def test_resume_refuses_other_settings(tmp_path):
                           checkpoint=path, resume=True, progress=False)
 
 
+
+def test_resume_with_a_larger_budget_extends_the_map_as_one_run(tmp_path):
+    """A finished map resumed with more iterations ends with exactly the archive and metric
+    history of one run asked for the larger total (the saved run was a whole number of
+    chunks); fewer iterations than it holds are refused; a short last chunk is recorded."""
+    from jaxmdrl.utils import UsageError
+
+    tess = qd.grid_tessellation((10, 10), 0.0, 1.0)
+    cfg = qd.MapElitesConfig(batch_size=16)
+
+    def run(iterations, path, resume=False, chunk=2):
+        return qd.run_map_elites(jax.random.key(3), qd.map_elites_init(tess, 4), cfg, qd.arm,
+                                 iterations, chunk=chunk, checkpoint=str(path), resume=resume,
+                                 progress=False)
+
+    one = run(10, tmp_path / "one.npz")
+    run(4, tmp_path / "ext.npz")
+    ext = run(10, tmp_path / "ext.npz", resume=True)
+    for name in ("genotypes", "fitness", "descriptors"):
+        np.testing.assert_array_equal(np.asarray(getattr(ext.state.archive, name)),
+                                      np.asarray(getattr(one.state.archive, name)))
+    for m in ("coverage", "qd_score", "max_fitness", "inserted"):
+        np.testing.assert_array_equal(ext.metrics[m], one.metrics[m])
+    assert int(ext.state.evals) == 10 * 16
+    _, meta, _ = qd.load_archive(str(tmp_path / "ext.npz"))
+    assert meta["driver"]["iterations_asked"] == [4, 10] and meta["driver"]["same_as_one_run"]
+    with pytest.raises(UsageError, match="already holds 10 iterations \\(160 evaluations\\)"):
+        run(8, tmp_path / "ext.npz", resume=True)
+    # 5 iterations end on a short chunk; a run of 9 would have split there differently
+    run(5, tmp_path / "odd.npz")
+    odd = run(9, tmp_path / "odd.npz", resume=True)
+    _, meta, _ = qd.load_archive(str(tmp_path / "odd.npz"))
+    assert meta["driver"]["same_as_one_run"] is False and int(odd.state.evals) == 9 * 16
+
+
 # ---------------------------------------------------------------- CMA-ME
 
 def test_cma_me_ranks_are_the_two_stage_improvement_rule():

@@ -5,7 +5,9 @@ distance [m], descriptor = the 6 duty factors on a 5^6 grid whose cells are cent
 0, 0.25, ..., 1 as in the original) and ``hexapod-xy`` (RTE, Chatzilygeroudis et al.
 2018: 3-s episodes, fitness = the arc-heading criterion [rad, <= 0], descriptor = final
 x-y on a 60 x 60 grid over [-1.5, 1.5]^2 m). The output file is also the checkpoint:
-``--resume`` continues an interrupted run bit-for-bit.
+``--resume`` continues an interrupted run bit-for-bit; with a larger ``--evals`` it extends
+a finished map (the map of one run with that budget when the earlier one ended on a whole
+chunk; same seed, batch and other settings).
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ def add_arguments(p) -> None:
     p.add_argument("--backend", choices=("auto", "mjx", "native"), default="auto",
                    help="auto: native MuJoCo on a CPU, MJX on a GPU")
     p.add_argument("--out", required=True, help="the map (.npz); also the checkpoint")
-    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out "
+                   "(an interrupted one, or a finished one to a larger --evals)")
     p.add_argument("--json", default=None, help="write the summary JSON (CONTRACTS.md)")
     p.add_argument("--batch", type=int, default=None,
                    help="evaluations per iteration (default 256 on CPU, 4096 on GPU)")
@@ -169,6 +172,13 @@ def run(args) -> int:
             "backend": backend, "env_task": spec["env_task"], "physics": args.physics,
             "command": "jaxmdrl map-elites " + " ".join(sys.argv[2:]) if len(sys.argv) > 2
             else "jaxmdrl map-elites"}
+    if args.resume:  # what the driver does not see: the same seed, task and physics
+        _, saved, _ = qd.load_archive(args.out)
+        for k in ("seed", "task", "backend", "physics"):
+            check(saved.get(k, meta[k]) == meta[k],
+                  f"cannot resume {args.out!r}: it was written with {k}={saved.get(k)!r}, this "
+                  f"run has {meta[k]!r} (use the same settings or a new --out)")
+        meta["earlier_commands"] = saved.get("earlier_commands", []) + [saved.get("command")]
     if not args.resume and os.path.exists(args.out):
         os.unlink(args.out)  # a new run: never resume by accident
     t0 = time.perf_counter()

@@ -127,7 +127,11 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     ask/tell are jitted around it). chunk: K iterations per compiled
     call and per checkpoint. checkpoint: path of the .npz written atomically after every
     chunk (also the final archive file); with ``resume=True`` and an existing file the
-    run continues from it (chunk, iterations, config and tessellation must match).
+    run continues from it (chunk, config and tessellation must match). ``iterations``
+    may be larger than the saved run's: a finished map is then extended to the new total,
+    and the result is the map of one run asked for that total from the start whenever the
+    saved iterations are a whole number of chunks (the checkpoint's ``driver`` metadata
+    records ``iterations_asked`` and ``same_as_one_run``).
     SIGTERM / SIGINT stop the run after the current chunk (checkpoint written);
     ``on_chunk(done, metrics_of_chunk)`` is called after each chunk.
     devices: where a jittable ``evaluate`` runs: ``"auto"`` (all visible devices; the
@@ -148,10 +152,20 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
     if resume and checkpoint and os.path.exists(checkpoint):
         loaded, saved_meta, arrays = load_archive(checkpoint)
         driver = saved_meta.get("driver", {})
-        for k in ("config", "chunk", "iterations"):
+        for k in ("config", "chunk"):
             check(driver.get(k) == run_meta[k],
                   f"cannot resume {checkpoint!r}: it was written with {k}={driver.get(k)!r}, "
                   f"this run has {run_meta[k]!r} (use the same settings or a new --out)")
+        done = int(driver["done"])
+        check(iterations >= done,
+              f"cannot resume {checkpoint!r}: it already holds {done} iterations "
+              f"({done * config.batch_size} evaluations), more than the {iterations} asked "
+              f"(ask for at least that many, or use a new --out)")
+        asked = list(driver.get("iterations_asked", [driver["iterations"]]))
+        run_meta["iterations_asked"] = asked if asked[-1] == iterations else asked + [iterations]
+        # a short last chunk of the earlier run is not where a longer run would have split
+        run_meta["same_as_one_run"] = bool(driver.get("same_as_one_run", True)) and (
+            iterations == driver["iterations"] or done % chunk == 0)
         check(saved_meta["tessellation"] == _tessellation_meta(state.archive.tessellation),
               f"cannot resume {checkpoint!r}: its tessellation differs from this run's")
         check(loaded.archive.genotypes.shape == state.archive.genotypes.shape,
@@ -169,7 +183,6 @@ def run_map_elites(key: jax.Array, state: MapElitesState, config: MapElitesConfi
                         state.archive.descriptors.dtype)),
                 iteration=loaded.iteration, evals=loaded.evals)
         key = jax.random.wrap_key_data(jnp.asarray(arrays["key"]))
-        done = int(driver["done"])
         for m in METRICS:
             history[m][:done] = arrays[f"history_{m}"][:done]
 
