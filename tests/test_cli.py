@@ -106,20 +106,23 @@ def test_plot_files_are_drawn_without_changing_the_callers_matplotlib(tmp_path, 
 
 def test_mjx_imports_quietly_where_stdout_is_a_python_object():
     """A notebook kernel's stdout is a Python object, not file descriptor 1: importing MJX
-    through jaxmdrl (here through the discrepancy workflow, which imports no env) prints
+    through jaxmdrl (here the discrepancy workflow's simulator; it imports no env) prints
     nothing into it. Re-running MJX's own import of its optional warp backend, unguarded,
     shows the line that is kept out."""
     code = ("import io, sys, importlib\n"
             "guarded, bare = io.StringIO(), io.StringIO()\n"
             "sys.stdout = guarded\n"
-            "from jaxmdrl.discrepancy import _sim\n"
-            "_sim._mjx()\n"
+            "import mujoco\n"
+            "from jaxmdrl.discrepancy import _effects, _sim\n"
+            "m = mujoco.MjModel.from_xml_path('jaxmdrl/envs/assets/cartpole.xml')\n"
+            "_sim.Simulator(m, _effects.build_library(m), _sim.SimConfig(2, 10, 2, 8), 0.02)\n"
             "import mujoco.mjx.warp\n"
             "sys.stdout = bare\n"
             "importlib.reload(mujoco.mjx.warp)\n"
             "sys.stdout = sys.__stdout__\n"
             "print(repr((guarded.getvalue(), bare.getvalue())))\n")
+    root = os.path.join(os.path.dirname(__file__), "..")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300, check=True)
+                          timeout=300, check=True, cwd=root)
     guarded, bare = eval(proc.stdout.strip().splitlines()[-1])
     assert guarded == "" and "Failed to import warp" in bare, (guarded, bare)

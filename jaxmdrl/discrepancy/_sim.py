@@ -55,14 +55,6 @@ from jaxmdrl.utils import full_precision, hlo_linalg_lowering, quiet_import_mjx
 _FRICTION = "stick"
 
 
-def _mjx():
-    # without its "Failed to import warp" line, also where stdout is a Python object (a
-    # notebook's kernel), which a redirect of file descriptor 1 did not reach
-    return quiet_import_mjx()
-
-
-
-
 def prepare_model(m: mujoco.MjModel) -> mujoco.MjModel:
     """A copy of ``m`` in which every actuator has an affine bias (zero where it had none),
     so that ``actuator_bias`` is a field edit. Physically identical to ``m``."""
@@ -145,7 +137,7 @@ class Simulator:
     """
 
     def __init__(self, m: mujoco.MjModel, lib: Library, cfg: SimConfig, dt: float):
-        mjx = _mjx()
+        mjx = quiet_import_mjx()  # without MJX's warp line on stdout
         self.m = m
         self.lib = lib
         self.cfg = cfg
