@@ -466,7 +466,6 @@ def test_resume_refuses_other_settings(tmp_path):
                           checkpoint=path, resume=True, progress=False)
 
 
-
 def test_resume_with_a_larger_budget_extends_the_map_as_one_run(tmp_path):
     """A finished map resumed with more iterations ends with exactly the archive and metric
     history of one run asked for the larger total (the saved run was a whole number of

@@ -113,6 +113,7 @@ def run(args) -> int:
     import numpy as np
 
     from jaxmdrl import qd
+    from jaxmdrl.replicates import check_same_settings
     from jaxmdrl.utils import check, device_description, write_json_atomic
 
     check(args.evals >= 1, f"--evals must be >= 1, got {args.evals}")
@@ -174,11 +175,11 @@ def run(args) -> int:
             else "jaxmdrl map-elites"}
     if args.resume:  # what the driver does not see: the same seed, task and physics
         _, saved, _ = qd.load_archive(args.out)
-        for k in ("seed", "task", "backend", "physics"):
-            check(saved.get(k, meta[k]) == meta[k],
-                  f"cannot resume {args.out!r}: it was written with {k}={saved.get(k)!r}, this "
-                  f"run has {meta[k]!r} (use the same settings or a new --out)")
-        meta["earlier_commands"] = saved.get("earlier_commands", []) + [saved.get("command")]
+        keys = ("seed", "task", "backend", "physics")
+        check_same_settings(args.out, {k: saved.get(k, meta[k]) for k in keys},
+                            {k: meta[k] for k in keys})
+        meta["earlier_commands"] = saved.get("earlier_commands", []) + (
+            [saved["command"]] if "command" in saved else [])
     if not args.resume and os.path.exists(args.out):
         os.unlink(args.out)  # a new run: never resume by accident
     t0 = time.perf_counter()
