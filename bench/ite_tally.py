@@ -50,14 +50,41 @@ def load(paths: list[str], explicit: bool) -> list[dict]:
                 raise SystemExit(f"ite_tally: {msg}; re-run `jaxmdrl ite` (it records the band)")
             print(f"skipped {msg}", file=sys.stderr)
             continue
-        maps.append({"file": p, "device": d.get("device"), "rows": [
+        maps.append({"file": p, "map": _map_key(p, d), "device": d.get("device"), "rows": [
             {"damage": r["damage"], "ratio": float(r["ratio_to_oracle_median"]),
              "trials": float(r["trials_median"]), "beats_baseline": bool(r["beats_baseline"]),
              "band_size": int(r["oracle_band_size"]),
              "rank": int(r["oracle_band_first_prior_rank"]),
              "cells": int(r["map_filled_cells"]),
              "met": not acceptance_misses(r)} for r in rows]})
-    return maps
+    return latest_per_map(maps)
+
+
+def _map_key(path: str, result: dict) -> str:
+    """The map a result was run on: its file when that file is kept in this repository
+    (a relative path that exists, e.g. bench/results/h100-2026-12-13/map_12M_fast.npz);
+    otherwise the result itself (maps in /tmp may share a name and differ)."""
+    m = result.get("config", {}).get("map")
+    if m and not os.path.isabs(m) and os.path.exists(m):
+        return os.path.normpath(m)
+    return path
+
+
+def latest_per_map(maps: list[dict]) -> list[dict]:
+    """One result per map: the latest by its results folder's date (``DEVICE-YYYY-MM-DD``),
+    so a map re-run by newer code (another oracle, e.g. full-precision physics) counts once."""
+    def date(m):
+        return os.path.basename(os.path.dirname(m["file"]))[-10:]
+
+    keep = {}
+    for m in maps:
+        if m["map"] not in keep or date(m) >= date(keep[m["map"]]):
+            keep[m["map"]] = m
+    for m in maps:
+        if keep[m["map"]] is not m:
+            print(f"skipped {m['file']}: a later result on the same map is "
+                  f"{keep[m['map']]['file']}", file=sys.stderr)
+    return [m for m in maps if keep[m["map"]] is m]
 
 
 def _short(path: str) -> str:

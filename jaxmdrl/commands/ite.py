@@ -92,6 +92,8 @@ def add_arguments(p) -> None:
                         "per backend (default: MAP.oracle.npz; for the shipped map, the "
                         "shipped native tables, then ~/.cache/jaxmdrl/hexapod_oracle.npz)")
     p.add_argument("--json", default=None, help="write the results (CONTRACTS.md)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar while the oracle is evaluated")
 
 
 def run(args) -> int:
@@ -129,9 +131,9 @@ def run(args) -> int:
     if missing:
         print(f"evaluating the map's {int(archive.filled.sum())} gaits on "
               f"{len(missing)} damaged robot(s) ({backend}) for the oracle ...", flush=True)
-        for d in missing:
-            tables[d] = ite.oracle_table(archive, d, backend=backend, episode_s=episode_s,
-                                         physics=meta.get("physics", "default"))
+        tables.update(zip(missing, ite.oracle_tables(
+            archive, missing, backend=backend, episode_s=episode_s,
+            physics=meta.get("physics", "default"), progress=not args.no_progress)))
         try:
             # only the new tables: the cache merges them with what it holds, and the
             # shipped native tables stay in the package, not copied to the user's cache
@@ -142,7 +144,8 @@ def run(args) -> int:
                   "to keep them", flush=True)
     t1 = time.perf_counter()
     summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,
-                                           args.seeds, config, backend, tables)
+                                           args.seeds, config, backend, tables,
+                                           physics=meta.get("physics", "default"))
     t2 = time.perf_counter()
     print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
           f"{'baseline':>8} {'random15':>8} {'pctile':>6} {'band':>5} {'rank':>5}  issue 4 "

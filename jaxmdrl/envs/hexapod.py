@@ -114,10 +114,10 @@ class HexapodConfig:
 
 
 # The GPU preset for maps at scale: Newton 3 iterations / 4 line-search steps, a
-# frictionless torso-floor contact (condim 1), 4 steps per scan iteration. Measured:
-# 10,060 five-second evaluations/s on one H100 at B = 32,768 against 7,201 for the XML's
-# settings (bench/results/h100-2026-12-12/hexapod_solver_sweep_session3.json; before the
-# full-precision products, which cost 1.9 % at the XML's settings); on 600
+# frictionless torso-floor contact (condim 1), 4 steps per scan iteration. Measured with
+# the full-precision physics: 10,050 five-second evaluations/s on one H100 at B = 65,536
+# (9,898 at 32,768) against 7,186 for the XML's settings, 11,300 against 8,301 on one H200
+# (bench/results/h100-2026-12-22/, h200-2026-12-22/). On 600
 # gaits of the shipped map (native MuJoCo) all stay valid and the 5-s distance moves by a
 # median 1.8 cm for the 300 best (corr 0.83; a 1 % tibia change moves them 0.7 cm) and
 # 1.1 cm for 300 others (corr 0.98). MJX and MuJoCo C agree less with the unconverged

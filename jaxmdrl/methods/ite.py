@@ -218,24 +218,70 @@ def adapt_host(key: jax.Array, archive: MapElitesArchive, evaluate: Callable,
 
 
 def oracle_table(archive: MapElitesArchive, damage, backend: str = "auto",
-                 episode_s: float = 5.0, batch: int = 1024,
+                 episode_s: float = 5.0, batch: int | None = None,
                  physics: str = "default") -> np.ndarray:
     """Distance ``[C]`` of every filled cell's gait on the robot with ``damage`` (empty
     cells -inf, invalid episodes 0 m): the oracle and the trial lookup table. ``physics``:
     the hexapod preset the map was built with (``hexapod.PHYSICS``)."""
-    from jaxmdrl.envs import hexapod
+    return oracle_tables(archive, [damage], backend, episode_s, batch, physics)[0]
 
+
+def oracle_tables(archive: MapElitesArchive, damages: Sequence, backend: str = "auto",
+                  episode_s: float = 5.0, batch: int | None = None,
+                  physics: str = "default", progress: bool = False) -> list[np.ndarray]:
+    """:func:`oracle_table` of several damages (names or ``hexapod.Damage``), one per damage.
+
+    On MJX every (damage, gait) pair is one row of a batch of damaged robots, in calls of
+    ``batch`` rows (default 16,384 on a GPU, 1,024 on a CPU), the last one padded, so the
+    whole oracle compiles once and fills the GPU: on one H100 (``--physics fast``), 6 damages
+    x 12,120 gaits take 41 s, 31 s of it compiling, where calls of 1,024 per damage took 85 s
+    for 6 x 11,325. Native MuJoCo evaluates each damage in turn (one model per damage).
+    ``progress``: a bar over the evaluations.
+    """
+    from tqdm.auto import tqdm
+
+    from jaxmdrl.envs import backends, hexapod
+
+    backend = backends.resolve_backend(backend)
+    if batch is None:
+        batch = 16384 if backend == "mjx" and jax.default_backend() != "cpu" else 1024
+    check(batch >= 1, f"batch must be >= 1, got {batch}")
+    dmg = [hexapod.damage_from_name(d) if isinstance(d, str) else d for d in damages]
     filled = np.flatnonzero(np.asarray(archive.filled))
     genotypes = np.asarray(archive.genotypes)[filled]
-    out = np.full(archive.num_cells, -np.inf, np.float64)
-    vals = []
-    for s in range(0, len(filled), batch):
-        f, _, v = hexapod.evaluate(genotypes[s:s + batch], damage, backend=backend,
-                                   episode_s=episode_s, task="duty", physics=physics)
-        vals.append(np.where(np.asarray(v), np.asarray(f, np.float64), 0.0))
-    if vals:
-        out[filled] = np.concatenate(vals)
-    return out
+    n, K = len(filled), len(dmg)
+    vals = np.zeros((K, n), np.float64)
+    config = hexapod.physics_config(physics, episode_s=episode_s)
+
+    def run(g, d):
+        o = hexapod.evaluate_outcome(g, d, backend=backend, config=config)
+        return np.where(np.asarray(o.valid), np.asarray(o.forward, np.float64), 0.0)
+
+    with tqdm(total=K * n, disable=not progress, desc="oracle", unit="eval") as bar:
+        if backend == "mjx" and n:
+            stacked = hexapod.stack_damages(dmg)
+            rows = K * n
+            size = min(batch, rows)  # one shape: the last call is padded to it
+            flat = np.zeros(rows, np.float64)
+            for s in range(0, rows, size):
+                idx = np.arange(s, s + size) % rows
+                d = jax.tree.map(lambda x, rows_=idx // n: x[rows_], stacked)
+                out = run(genotypes[idx % n], d)
+                take = min(size, rows - s)
+                flat[s:s + take] = out[:take]
+                bar.update(take)
+            vals = flat.reshape(K, n)
+        else:
+            for k, d in enumerate(dmg):
+                for s in range(0, n, batch):
+                    vals[k, s:s + batch] = run(genotypes[s:s + batch], d)
+                    bar.update(len(genotypes[s:s + batch]))
+    tables = []
+    for k in range(K):
+        out = np.full(archive.num_cells, -np.inf, np.float64)
+        out[filled] = vals[k]
+        tables.append(out)
+    return tables
 
 
 def summarize(damage: str, trace: dict, table: np.ndarray, archive: MapElitesArchive,
@@ -299,17 +345,19 @@ def _random_search(table: np.ndarray, trials: int, draws: int = 1000) -> float:
 
 def run_ite(key: jax.Array, archive: MapElitesArchive, damages: Sequence[str], seeds: int,
             config: ITEConfig = ITEConfig(), backend: str = "auto",
-            tables: dict | None = None) -> tuple[list, list, dict]:
+            tables: dict | None = None, physics: str = "default") -> tuple[list, list, dict]:
     """IT&E on each damage x ``seeds`` seeds (one vmapped, jitted call for all).
 
     tables: optional cached oracle tables by damage name (computed with
-    :func:`oracle_table` when missing). Returns ``(summaries, replicates, tables)``.
+    :func:`oracle_tables` when missing, with the hexapod preset ``physics`` the map was
+    built with). Returns ``(summaries, replicates, tables)``.
     """
     check(seeds >= 1, f"seeds must be >= 1, got {seeds}")
     tables = dict(tables or {})
-    for d in damages:
-        if d not in tables:
-            tables[d] = oracle_table(archive, d, backend=backend, episode_s=config.episode_s)
+    missing = [d for d in damages if d not in tables]
+    if missing:
+        tables.update(zip(missing, oracle_tables(archive, missing, backend=backend,
+                                                 episode_s=config.episode_s, physics=physics)))
     stacked = jnp.asarray(np.stack([tables[d] for d in damages]), archive.fitness.dtype)
     keys = jax.random.split(key, len(damages) * seeds).reshape(len(damages), seeds)
     traces = jax.device_get(adapt_replicates(keys, archive, stacked, config))
