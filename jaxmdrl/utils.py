@@ -222,29 +222,56 @@ def quiet_import_mjx():
 
 
 @contextlib.contextmanager
-def hlo_linalg_lowering():
-    """While active, ``cholesky`` and ``triangular_solve`` lower on the CPU to the HLO ops
-    (``stablehlo.cholesky``/``triangular_solve``, expanded by XLA) instead of LAPACK
-    custom calls, avoiding the batched-LAPACK thread-pool wedge (the known issue in :mod:`jaxmdrl.envs.backends` and
-    :mod:`jaxmdrl.discrepancy._sim`).
+def hlo_linalg_lowering(cholesky: str = "hlo"):
+    """While active, batched ``cholesky`` and ``triangular_solve`` on the CPU do not lower to
+    jaxlib's batched LAPACK custom calls, whose kernels spread a batch over XLA's intra-op
+    thread pool (``ParallelBatchMap``) and can wedge it for good when the pool is small (the
+    known issue in :mod:`jaxmdrl.envs.backends` and :mod:`jaxmdrl.discrepancy._sim`).
+
+    ``triangular_solve`` always lowers to the HLO op (expanded by XLA). ``cholesky="hlo"``
+    does the same for the factorisation; ``"lapack-per-matrix"`` keeps LAPACK's ``potrf`` but
+    calls it on one matrix at a time in a loop over the batch, so no call has a batch to
+    spread: measured on MJX's hexapod (2-core CPU, B = 64, 1-s episodes), 1.26 s per call
+    against 1.54 s with the batched LAPACK calls and 5.5 s with the HLO Cholesky.
 
     Only programs lowered inside the block are affected (a jitted function lowers at its
-    first call for given shapes); other platforms are untouched. A no-op if this JAX
-    version lays out its lowering tables differently.
+    first call for given shapes), and JAX reuses its lowering of an inner jitted function
+    (``jnp.linalg.cholesky`` is one) for the same shapes, whatever mode it was lowered in;
+    other platforms are untouched. A no-op if this JAX version lays out its lowering tables
+    differently.
     """
+    check(cholesky in ("hlo", "lapack-per-matrix"),
+          f"cholesky must be 'hlo' or 'lapack-per-matrix', got {cholesky!r}")
     try:
         from jax._src.interpreters import mlir  # noqa: PLC0415
         from jax._src.lax import linalg  # noqa: PLC0415
 
         table = mlir._platform_specific_lowerings["cpu"]
         prims = (linalg.cholesky_p, linalg.triangular_solve_p)
+        entry = mlir.LoweringRuleEntry
     except (ImportError, AttributeError, KeyError):  # pragma: no cover - other JAX layout
         yield
         return
     saved = {p: table.pop(p) for p in prims if p in table}
+    lapack = saved.get(linalg.cholesky_p)
+    if cholesky == "lapack-per-matrix" and lapack is not None:
+        def per_matrix(ctx, x, **params):
+            aval, = ctx.avals_in
+            if aval.ndim == 2:
+                return lapack.rule(ctx, x, **params)
+            n = aval.shape[-1]
+
+            def loop(x):
+                one = lambda a: linalg.cholesky_p.bind(a, **params)
+                return jax.lax.map(one, x.reshape(-1, n, n)).reshape(x.shape)
+
+            return mlir.lower_fun(loop, multiple_results=False)(ctx, x)
+
+        table[linalg.cholesky_p] = entry(per_matrix, lapack.inline)
     try:
         yield
     finally:
+        table.pop(linalg.cholesky_p, None)
         table.update(saved)
 
 

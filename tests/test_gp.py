@@ -2,6 +2,8 @@
 Algorithm 2.1 and scikit-learn's GaussianProcessRegressor; invariants of the
 fixed-capacity data set (padding, no recompilation, incremental append)."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -606,3 +608,37 @@ def test_tril_inverse_matches_numpy_for_every_padding(x64):
         ref = np.linalg.inv(L)
         got = np.asarray(inverse(jnp.asarray(L)))
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max(), err_msg=str(C))
+
+
+def test_cpu_linalg_lowering_without_batched_lapack_matches_numpy():
+    """``utils.hlo_linalg_lowering`` (the guard against the batched-LAPACK wedge of XLA:CPU)
+    must not change results: batches [3, 2] of SPD matrices factorised and solved inside
+    it, with LAPACK's Cholesky called per matrix or with the HLO one, equal NumPy's float64
+    Cholesky and solve; per matrix, the compiled program has only unbatched LAPACK calls,
+    with the HLO one none. Each mode gets matrices of its own size: JAX caches the lowering
+    of jnp.linalg.cholesky's inner jit by shapes. A misspelt mode is refused."""
+    from jaxmdrl.utils import UsageError, hlo_linalg_lowering
+
+    def factor_solve(m, r):
+        chol = jnp.linalg.cholesky(m)
+        return chol, jax.scipy.linalg.solve_triangular(chol, r, lower=True)
+
+    rng = np.random.default_rng(0)
+    for mode, n in (("lapack-per-matrix", 5), ("hlo", 7)):
+        a = rng.normal(size=(3, 2, n, n))
+        spd = a @ np.swapaxes(a, -1, -2) + n * np.eye(n)
+        b = rng.normal(size=(3, 2, n, 1))
+        want_l = np.linalg.cholesky(spd)
+        want_x = np.linalg.solve(want_l, b)
+        with hlo_linalg_lowering(mode):
+            fn = jax.jit(factor_solve)
+            text = fn.lower(spd.astype(np.float32), b.astype(np.float32)).as_text()
+            chol, x = fn(spd.astype(np.float32), b.astype(np.float32))
+        np.testing.assert_allclose(chol, want_l, rtol=0, atol=2e-5)
+        np.testing.assert_allclose(x, want_x, rtol=0, atol=2e-5)
+        if jax.default_backend() == "cpu":
+            assert "lapack_strsm" not in text and "triangular_solve" in text
+            batch_dims = re.findall(r'lapack_spotrf_ffi.*?num_batch_dims = "(\d+)"', text)
+            assert batch_dims == (["0"] if mode == "lapack-per-matrix" else []), batch_dims
+    with pytest.raises(UsageError, match="cholesky must be"), hlo_linalg_lowering("per-matrix"):
+        pass

@@ -5,6 +5,7 @@ MJX on a CPU compiles slowly (~30 s), so every MJX comparison shares one compile
 """
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -118,14 +119,40 @@ def test_random_gaits_are_mostly_valid():
 # MJX vs native
 
 
+_MJX_IR = {}  # the StableHLO modules compiled for damaged_batch's MJX call, by file name
+
+
 @pytest.fixture(scope="module")
-def damaged_batch():
+def damaged_batch(tmp_path_factory):
     names = ["none", "leg-0", "short-2", "lock-4", "weak-7", "leg-5", "none", "leg-3"]
     g = np.asarray(H.random_genotypes(jax.random.key(11), len(names)))
     dmg = H.stack_damages([H.damage_from_name(n) for n in names])
     native = H.evaluate_outcome(g, dmg, backend="native")
-    mjx = H.evaluate_outcome(g, dmg, backend="mjx")
+    dump = tmp_path_factory.mktemp("mjx_ir")
+    jax.config.update("jax_dump_ir_to", str(dump))  # written before the compilation cache
+    try:
+        mjx = H.evaluate_outcome(g, dmg, backend="mjx")
+    finally:
+        jax.config.update("jax_dump_ir_to", "")
+    _MJX_IR.update({p.name: p.read_text() for p in dump.glob("*.mlir")})
     return g, dmg, native, mjx
+
+
+def test_mjx_rollout_lowers_without_batched_lapack_calls(damaged_batch):
+    """The MJX evaluation's Cholesky factorisations and triangular solves (mass matrix,
+    constraint solver) are not compiled as jaxlib's batched LAPACK calls, which wedged the
+    MJX program at B = 256 on the 2-core CPU (jaxmdrl.envs.backends, "Known issue"): in the
+    rollout module (the largest one the MJX call compiled) every LAPACK call is a Cholesky of
+    one matrix (no batch dimension) and the triangular solves are HLO ops."""
+    assert _MJX_IR, "the MJX call compiled nothing new (already in jit's cache?)"
+    rollout = max(_MJX_IR.values(), key=len)
+    assert "stablehlo.while" in rollout  # the episode's scan
+    calls = re.findall(r"custom_call @(lapack_\w+)\(.*?num_batch_dims = \"(\d+)\"", rollout)
+    assert rollout.count("lapack_") == len(calls)  # every LAPACK call was parsed
+    assert {name for name, _ in calls} <= {"lapack_spotrf_ffi"}, calls
+    assert {dims for _, dims in calls} <= {"0"}, calls
+    if jax.default_backend() == "cpu":  # elsewhere they lower to the platform's solvers
+        assert calls and "stablehlo.triangular_solve" in rollout
 
 
 def test_backends_agree(damaged_batch):

@@ -202,9 +202,10 @@ def test_oracle_of_several_damages_is_each_damage_evaluated_alone():
     """``oracle_tables`` on MJX puts every (damage, gait) pair in one batch of damaged
     robots, in calls of ``batch`` rows with the last one padded: here 2 damages (a name and
     a ``Damage``) x 5 gaits in calls of 4, so the calls cross from one damage to the next.
-    Each table must be that damage's own evaluation of the gaits (native: the same batch,
-    so exactly; MJX: float32 rounding of other batch shapes, 1.1e-7 m measured over 1 s),
-    with -inf in the empty cells."""
+    Each table must be that damage's own evaluation of the gaits, up to the float32 rounding
+    of control tables computed in other batch shapes (measured over 1 s: 0 natively and
+    1.1e-7 m with MJX on a CPU, 1.9e-9 m natively with the tables from an H100), with -inf
+    in the empty cells."""
     archive, _, _ = _shipped()
     filled = np.flatnonzero(np.asarray(archive.filled))
     keep = filled[::1000][:5]
@@ -213,13 +214,13 @@ def test_oracle_of_several_damages_is_each_damage_evaluated_alone():
     small = archive.replace(fitness=jnp.asarray(fit))
     damages = ["leg-1", hexapod.shorten_leg(3, 0.5)]
     genotypes = np.asarray(archive.genotypes)[keep]
-    for backend, atol in (("native", 0.0), ("mjx", 1e-5)):
+    for backend in ("native", "mjx"):
         tables = ite.oracle_tables(small, damages, backend=backend, episode_s=1.0, batch=4)
         assert len(tables) == 2
         for table, damage in zip(tables, damages):
             f, _, v = hexapod.evaluate(genotypes, damage, backend=backend, episode_s=1.0)
             np.testing.assert_allclose(table[keep], np.where(np.asarray(v), np.asarray(f), 0.0),
-                                       rtol=0, atol=atol)
+                                       rtol=0, atol=1e-5)
             assert np.isneginf(np.delete(table, keep)).all()
         assert np.abs(tables[0][keep] - tables[1][keep]).max() > 1e-3  # two robots differ
     single = ite.oracle_table(small, "leg-1", backend="native", episode_s=1.0)

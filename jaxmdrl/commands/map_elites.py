@@ -12,6 +12,7 @@ chunk; same seed, batch and other settings).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -113,8 +114,9 @@ def run(args) -> int:
     import numpy as np
 
     from jaxmdrl import qd
+    from jaxmdrl.envs.backends import MJX_CPU_CHOLESKY
     from jaxmdrl.replicates import check_same_settings
-    from jaxmdrl.utils import check, device_description, write_json_atomic
+    from jaxmdrl.utils import check, device_description, hlo_linalg_lowering, write_json_atomic
 
     check(args.evals >= 1, f"--evals must be >= 1, got {args.evals}")
     check(not args.resume or os.path.exists(args.out),
@@ -183,10 +185,14 @@ def run(args) -> int:
     if not args.resume and os.path.exists(args.out):
         os.unlink(args.out)  # a new run: never resume by accident
     t0 = time.perf_counter()
-    result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate,
-                               iterations, chunk=chunk, checkpoint=args.out,
-                               resume=args.resume, host_evaluate=host,
-                               progress=not args.no_progress, meta=meta, desc=args.task)
+    # MJX traced inside the driver's compiled chunks: lower it without the batched LAPACK
+    # calls that can wedge XLA:CPU (envs.backends, "Known issue"); a no-op on a GPU
+    guard = hlo_linalg_lowering(MJX_CPU_CHOLESKY) if backend == "mjx" else contextlib.nullcontext()
+    with guard:
+        result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate,
+                                   iterations, chunk=chunk, checkpoint=args.out,
+                                   resume=args.resume, host_evaluate=host,
+                                   progress=not args.no_progress, meta=meta, desc=args.task)
     wall = time.perf_counter() - t0
     m = qd.archive_metrics(result.state.archive, spec["qd_offset"])
     evals = int(result.state.evals)
