@@ -260,10 +260,11 @@ def test_mjx_effect_edit_matches_native_edited_model(cartpole, effect):
 
 
 def test_replay_lowers_without_lapack_custom_calls(cartpole):
-    """The replay's Cholesky/triangular solves (MJX's mass matrix, Newton Hessian, implicit
-    step) lower to XLA's own HLO ops, not to jaxlib's batched LAPACK custom calls that can
-    wedge the 2-thread XLA:CPU pool (see jaxmdrl.discrepancy._sim); the same program
-    lowered outside the guard does contain them, and the guard restores the table."""
+    """The replay's Cholesky factorisations and triangular solves (MJX's mass matrix, Newton
+    Hessian, implicit step) are not lowered to jaxlib's batched LAPACK custom calls that can
+    wedge the 2-thread XLA:CPU pool (see jaxmdrl.discrepancy._sim): the solves are HLO ops
+    and every LAPACK call is a Cholesky of one matrix; the same program lowered outside the
+    guard has batched ``potrf`` and ``trsm`` calls, and the guard restores the table."""
     from jaxmdrl.discrepancy import _data, _sim
 
     data = dc.synthesize(CARTPOLE, [], N=2, T=12, seed=0)
@@ -274,15 +275,19 @@ def test_replay_lowers_without_lapack_custom_calls(cartpole):
     th = np.asarray(lib.theta0, np.float32)
     guarded = dc.Simulator(cartpole, lib, cfg, 0.02)
     # lowered for the CPU (the guard's platform) wherever the test runs
-    with _sim.hlo_linalg_lowering():
+    with _sim.hlo_linalg_lowering(_sim.REPLAY_CHOLESKY):
         text = guarded._jvp.trace(th, th, seg).lower(lowering_platforms=("cpu",)).as_text()
-    assert "cholesky" in text and "triangular_solve" in text
-    # no LAPACK kernel, and no custom call but buffer allocation (jaxlib 0.11's empty arrays)
-    assert "lapack" not in text
-    assert set(re.findall(r"custom_call @(\w+)", text)) <= {"AllocateBuffer"}, text
+    assert "triangular_solve" in text
+    # no custom call but one-matrix Choleskys and buffer allocation (jaxlib 0.11's empty arrays)
+    assert set(re.findall(r"custom_call @(\w+)", text)) <= {"AllocateBuffer",
+                                                             "lapack_spotrf_ffi"}, text
+    batch_dims = re.findall(r'lapack_spotrf_ffi.*?num_batch_dims = "(\d+)"', text)
+    assert batch_dims and set(batch_dims) == {"0"}
+    assert len(batch_dims) == text.count("lapack_")  # every LAPACK call was parsed
     plain = dc.Simulator(cartpole, lib, cfg, 0.02)._jvp.trace(th, th, seg).lower(
         lowering_platforms=("cpu",)).as_text()
     assert "lapack_spotrf" in plain and "lapack_strsm" in plain
+    assert set(re.findall(r'lapack_s\w+.*?num_batch_dims = "(\d+)"', plain)) - {"0"}
 
 
 # ---------------------------------------------------------------- the workflow

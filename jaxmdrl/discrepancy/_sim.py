@@ -32,9 +32,12 @@ the pool has threads (e.g. the primal and tangent solves of a JVP on a 2-core ma
 every thread waits for work only they could run and the program never finishes (seen
 with the hexapod at 32 segments: both ``tf_XLAEigen`` threads in ``ParallelBatchMap``
 inside ``lapack_strsm_ffi``; ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not
-prevent it). The replay is therefore lowered with XLA's own HLO Cholesky and triangular
-solve (expanded by the XLA compiler into plain loops, no custom call) for the duration
-of its lowering only (:func:`hlo_linalg_lowering`).
+prevent it). The replay is therefore lowered, for the duration of its lowering only
+(:func:`hlo_linalg_lowering`), with XLA's own HLO triangular solve and with LAPACK's
+Cholesky called on one matrix at a time, in a loop over the batch, so that no LAPACK call
+has a batch to spread (``REPLAY_CHOLESKY``). Until 2026-12-22 the Cholesky was XLA's HLO op
+too; on the 2-core CPU the per-matrix LAPACK calls took tests/test_discrepancy_hexapod.py
+from 438 s to 306 s, with the same verdicts.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ from jaxmdrl.discrepancy._effects import Library
 from jaxmdrl.utils import full_precision, hlo_linalg_lowering, quiet_import_mjx
 
 
+REPLAY_CHOLESKY = "lapack-per-matrix"  # how the replay lowers Cholesky on a CPU (module doc)
 _FRICTION = "stick"
 
 
@@ -278,7 +282,7 @@ class Simulator:
         return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
 
     def _call(self, theta, tangent, seg):
-        with hlo_linalg_lowering():  # lowering happens at the first call (see module doc)
+        with hlo_linalg_lowering(REPLAY_CHOLESKY):  # lowers at the first call (module doc)
             return self._jvp(jnp.asarray(theta, self._dtype()), jnp.asarray(tangent, self._dtype()), seg)
 
     def predict(self, theta, seg):
