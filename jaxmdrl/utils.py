@@ -222,17 +222,18 @@ def quiet_import_mjx():
 
 
 @contextlib.contextmanager
-def hlo_linalg_lowering(cholesky: str = "hlo"):
+def unbatched_cpu_linalg(cholesky: str = "lapack-per-matrix"):
     """While active, batched ``cholesky`` and ``triangular_solve`` on the CPU do not lower to
     jaxlib's batched LAPACK custom calls, whose kernels spread a batch over XLA's intra-op
     thread pool (``ParallelBatchMap``) and can wedge it for good when the pool is small (the
     known issue in :mod:`jaxmdrl.envs.backends` and :mod:`jaxmdrl.discrepancy._sim`).
 
-    ``triangular_solve`` always lowers to the HLO op (expanded by XLA). ``cholesky="hlo"``
-    does the same for the factorisation; ``"lapack-per-matrix"`` keeps LAPACK's ``potrf`` but
-    calls it on one matrix at a time in a loop over the batch, so no call has a batch to
-    spread: measured on MJX's hexapod (2-core CPU, B = 64, 1-s episodes), 1.26 s per call
-    against 1.54 s with the batched LAPACK calls and 5.5 s with the HLO Cholesky.
+    ``triangular_solve`` always lowers to the HLO op (expanded by XLA). The default
+    ``cholesky="lapack-per-matrix"`` keeps LAPACK's ``potrf`` but calls it on one matrix at a
+    time in a loop over the batch, so no call has a batch to spread; ``"hlo"`` lowers the
+    factorisation to the HLO op too (what the discrepancy replay used until 2026-12-22).
+    Measured on MJX's hexapod (2-core CPU, B = 64, 1-s episodes): 1.26 s per call per
+    matrix, 1.54 s with the batched LAPACK calls, 5.5 s with the HLO Cholesky.
 
     Only programs lowered inside the block are affected (a jitted function lowers at its
     first call for given shapes), and JAX reuses its lowering of an inner jitted function

@@ -275,7 +275,7 @@ def test_replay_lowers_without_lapack_custom_calls(cartpole):
     th = np.asarray(lib.theta0, np.float32)
     guarded = dc.Simulator(cartpole, lib, cfg, 0.02)
     # lowered for the CPU (the guard's platform) wherever the test runs
-    with _sim.hlo_linalg_lowering(_sim.REPLAY_CHOLESKY):
+    with _sim.unbatched_cpu_linalg():
         text = guarded._jvp.trace(th, th, seg).lower(lowering_platforms=("cpu",)).as_text()
     assert "triangular_solve" in text
     # no custom call but one-matrix Choleskys and buffer allocation (jaxlib 0.11's empty arrays)

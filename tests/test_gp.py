@@ -611,13 +611,13 @@ def test_tril_inverse_matches_numpy_for_every_padding(x64):
 
 
 def test_cpu_linalg_lowering_without_batched_lapack_matches_numpy():
-    """``utils.hlo_linalg_lowering`` (the guard against the batched-LAPACK wedge of XLA:CPU)
+    """``utils.unbatched_cpu_linalg`` (the guard against the batched-LAPACK wedge of XLA:CPU)
     must not change results: batches [3, 2] of SPD matrices factorised and solved inside
     it, with LAPACK's Cholesky called per matrix or with the HLO one, equal NumPy's float64
     Cholesky and solve; per matrix, the compiled program has only unbatched LAPACK calls,
     with the HLO one none. Each mode gets matrices of its own size: JAX caches the lowering
     of jnp.linalg.cholesky's inner jit by shapes. A misspelt mode is refused."""
-    from jaxmdrl.utils import UsageError, hlo_linalg_lowering
+    from jaxmdrl.utils import UsageError, unbatched_cpu_linalg
 
     def factor_solve(m, r):
         chol = jnp.linalg.cholesky(m)
@@ -630,7 +630,7 @@ def test_cpu_linalg_lowering_without_batched_lapack_matches_numpy():
         b = rng.normal(size=(3, 2, n, 1))
         want_l = np.linalg.cholesky(spd)
         want_x = np.linalg.solve(want_l, b)
-        with hlo_linalg_lowering(mode):
+        with unbatched_cpu_linalg(mode):
             fn = jax.jit(factor_solve)
             text = fn.lower(spd.astype(np.float32), b.astype(np.float32)).as_text()
             chol, x = fn(spd.astype(np.float32), b.astype(np.float32))
@@ -640,5 +640,5 @@ def test_cpu_linalg_lowering_without_batched_lapack_matches_numpy():
             assert "lapack_strsm" not in text and "triangular_solve" in text
             batch_dims = re.findall(r'lapack_spotrf_ffi.*?num_batch_dims = "(\d+)"', text)
             assert batch_dims == (["0"] if mode == "lapack-per-matrix" else []), batch_dims
-    with pytest.raises(UsageError, match="cholesky must be"), hlo_linalg_lowering("per-matrix"):
+    with pytest.raises(UsageError, match="cholesky must be"), unbatched_cpu_linalg("per-matrix"):
         pass

@@ -114,9 +114,8 @@ def run(args) -> int:
     import numpy as np
 
     from jaxmdrl import qd
-    from jaxmdrl.envs.backends import MJX_CPU_CHOLESKY
     from jaxmdrl.replicates import check_same_settings
-    from jaxmdrl.utils import check, device_description, hlo_linalg_lowering, write_json_atomic
+    from jaxmdrl.utils import check, device_description, unbatched_cpu_linalg, write_json_atomic
 
     check(args.evals >= 1, f"--evals must be >= 1, got {args.evals}")
     check(not args.resume or os.path.exists(args.out),
@@ -187,7 +186,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     # MJX traced inside the driver's compiled chunks: lower it without the batched LAPACK
     # calls that can wedge XLA:CPU (envs.backends, "Known issue"); a no-op on a GPU
-    guard = hlo_linalg_lowering(MJX_CPU_CHOLESKY) if backend == "mjx" else contextlib.nullcontext()
+    guard = unbatched_cpu_linalg() if backend == "mjx" else contextlib.nullcontext()
     with guard:
         result = qd.run_map_elites(jax.random.key(args.seed), init_state, config, evaluate,
                                    iterations, chunk=chunk, checkpoint=args.out,

@@ -33,9 +33,9 @@ every thread waits for work only they could run and the program never finishes (
 with the hexapod at 32 segments: both ``tf_XLAEigen`` threads in ``ParallelBatchMap``
 inside ``lapack_strsm_ffi``; ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` does not
 prevent it). The replay is therefore lowered, for the duration of its lowering only
-(:func:`hlo_linalg_lowering`), with XLA's own HLO triangular solve and with LAPACK's
+(:func:`unbatched_cpu_linalg`), with XLA's own HLO triangular solve and with LAPACK's
 Cholesky called on one matrix at a time, in a loop over the batch, so that no LAPACK call
-has a batch to spread (``REPLAY_CHOLESKY``). Until 2026-12-22 the Cholesky was XLA's HLO op
+has a batch to spread. Until 2026-12-22 the Cholesky was XLA's HLO op
 too; on the 2-core CPU the per-matrix LAPACK calls took tests/test_discrepancy_hexapod.py
 from 438 s to 306 s, with the same verdicts.
 """
@@ -52,10 +52,9 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy._effects import Library
-from jaxmdrl.utils import full_precision, hlo_linalg_lowering, quiet_import_mjx
+from jaxmdrl.utils import full_precision, quiet_import_mjx, unbatched_cpu_linalg
 
 
-REPLAY_CHOLESKY = "lapack-per-matrix"  # how the replay lowers Cholesky on a CPU (module doc)
 _FRICTION = "stick"
 
 
@@ -282,7 +281,7 @@ class Simulator:
         return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
 
     def _call(self, theta, tangent, seg):
-        with hlo_linalg_lowering(REPLAY_CHOLESKY):  # lowers at the first call (module doc)
+        with unbatched_cpu_linalg():  # lowers at the first call (module doc)
             return self._jvp(jnp.asarray(theta, self._dtype()), jnp.asarray(tangent, self._dtype()), seg)
 
     def predict(self, theta, seg):

@@ -33,15 +33,15 @@ the batched LAPACK Cholesky's ``ParallelBatchMap`` waiting for batch tasks that 
 could run. First seen under heavy load, then 3 times out of 3 on an idle machine (1-s
 episodes); never at B <= 64 nor on the native path. ``xla_cpu_multi_thread_eigen=False`` (as a
 jit compiler option or in ``XLA_FLAGS``) does not prevent it. What does is lowering without
-batched LAPACK calls (:func:`jaxmdrl.utils.hlo_linalg_lowering`): the MJX path here lowers
-with HLO triangular solves and LAPACK's Cholesky called on one matrix at a time
-(``MJX_CPU_CHOLESKY``; B = 256, 1-s episodes: 2 runs of 2 finished, 46-50 evals/s, and at
-B = 64 it is faster than the batched calls, 1.26 s against 1.54 s; XLA's HLO Cholesky also
-prevents the wedge but took 5.5 s). ``jaxmdrl map-elites --backend mjx``, whose driver traces
-MJX into its own compiled chunks, lowers them the same way. A program of yours that jits
-:func:`mjx_rollout_fn` (or ``hexapod.evaluate_fn``) into its own function should make its
-first call inside ``hlo_linalg_lowering("lapack-per-matrix")`` on a CPU. On a CPU the native
-backend (the default, ``"auto"``) is faster anyway.
+batched LAPACK calls (:func:`jaxmdrl.utils.unbatched_cpu_linalg`): the MJX path here lowers
+with HLO triangular solves and LAPACK's Cholesky called on one matrix at a time (B = 256,
+1-s episodes: 2 runs of 2 finished, 46-50 evals/s; at B = 64 it is faster than the batched
+calls, 1.26 s against 1.54 s; XLA's HLO Cholesky also prevents the wedge but took 5.5 s).
+``jaxmdrl map-elites --backend mjx``, whose driver traces MJX into its own compiled chunks,
+lowers them the same way. A program of yours that jits :func:`mjx_rollout_fn` (or
+``hexapod.evaluate_fn``) into its own function should make its first call inside
+``unbatched_cpu_linalg()`` on a CPU. On a CPU the native backend (the default, ``"auto"``)
+is faster anyway: 8.7-14x MJX at B = 64..4096 (bench/results/cpu-2026-12-22/).
 
 Time convention (both backends): the features of step ``t`` are computed from the state
 *after* step ``t`` (qpos, qvel) and from the sensors of the forward pass *of* step ``t``
@@ -61,10 +61,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxmdrl.utils import check, full_precision, hlo_linalg_lowering
+from jaxmdrl.utils import check, full_precision, unbatched_cpu_linalg
 
 BACKENDS = ("auto", "mjx", "native")
-MJX_CPU_CHOLESKY = "lapack-per-matrix"  # how MJX programs lower Cholesky on a CPU (Known issue)
 REDUCTIONS = ("mean", "min", "max", "last", "any_nonfinite")
 
 
@@ -267,7 +266,7 @@ def _mjx_summary(spec, params, edit, batch_edit):
     key = ("mjx_jit", batch_edit)
     if key not in spec._cache:
         spec._cache[key] = jax.jit(mjx_rollout_fn(spec, batch_edit))
-    with hlo_linalg_lowering(MJX_CPU_CHOLESKY):  # the known issue above; lowers at a first call
+    with unbatched_cpu_linalg():  # the known issue above; lowers at a first call
         return spec._cache[key](params, edit)
 
 
