@@ -118,6 +118,7 @@ def run(args) -> int:
     check(args.seeds >= 1 and args.max_trials >= 1, "--seeds and --max-trials must be >= 1")
     backend = resolve_backend(args.backend)
     episode_s = float(meta.get("episode_s", 5.0))
+    physics = meta.get("physics", "default")
     config = ite.ITEConfig(max_trials=args.max_trials, stop_ratio=args.stop_ratio,
                            lengthscale=args.lengthscale, kappa=args.kappa,
                            exclude_tried=args.no_repeat,
@@ -133,7 +134,7 @@ def run(args) -> int:
               f"{len(missing)} damaged robot(s) ({backend}) for the oracle ...", flush=True)
         tables.update(zip(missing, ite.oracle_tables(
             archive, missing, backend=backend, episode_s=episode_s,
-            physics=meta.get("physics", "default"), progress=not args.no_progress)))
+            physics=physics, progress=not args.no_progress)))
         try:
             # only the new tables: the cache merges them with what it holds, and the
             # shipped native tables stay in the package, not copied to the user's cache
@@ -145,7 +146,7 @@ def run(args) -> int:
     t1 = time.perf_counter()
     summaries, replicates, _ = ite.run_ite(jax.random.key(args.seed), archive, damages,
                                            args.seeds, config, backend, tables,
-                                           physics=meta.get("physics", "default"))
+                                           physics=physics)
     t2 = time.perf_counter()
     print(f"{'damage':<10} {'trials':>6} {'speed m/s':>9} {'oracle':>7} {'ratio':>6} "
           f"{'baseline':>8} {'random15':>8} {'pctile':>6} {'band':>5} {'rank':>5}  issue 4 "

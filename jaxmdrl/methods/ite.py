@@ -26,6 +26,7 @@ Distances are metres covered along +x in ``episode_s`` seconds; speeds are m/s.
 
 from __future__ import annotations
 
+import operator
 from typing import Callable, Sequence
 
 import jax
@@ -249,39 +250,33 @@ def oracle_tables(archive: MapElitesArchive, damages: Sequence, backend: str = "
     dmg = [hexapod.damage_from_name(d) if isinstance(d, str) else d for d in damages]
     filled = np.flatnonzero(np.asarray(archive.filled))
     genotypes = np.asarray(archive.genotypes)[filled]
-    n, K = len(filled), len(dmg)
-    vals = np.zeros((K, n), np.float64)
-    config = hexapod.physics_config(physics, episode_s=episode_s)
+    n, rows = len(filled), len(dmg) * len(filled)
 
-    def run(g, d):
-        o = hexapod.evaluate_outcome(g, d, backend=backend, config=config)
-        return np.where(np.asarray(o.valid), np.asarray(o.forward, np.float64), 0.0)
+    def distance(g, d):  # invalid episodes count 0 m
+        f, _, v = hexapod.evaluate(g, d, backend=backend, episode_s=episode_s, physics=physics)
+        return np.where(np.asarray(v), np.asarray(f, np.float64), 0.0)
 
-    with tqdm(total=K * n, disable=not progress, desc="oracle", unit="eval") as bar:
-        if backend == "mjx" and n:
+    # row r = k * n + i: damage k, gait i
+    vals = np.zeros(rows, np.float64)
+    with tqdm(total=rows, disable=not progress, desc="oracle", unit="eval") as bar:
+        if backend == "mjx" and rows:
             stacked = hexapod.stack_damages(dmg)
-            rows = K * n
             size = min(batch, rows)  # one shape: the last call is padded to it
-            flat = np.zeros(rows, np.float64)
             for s in range(0, rows, size):
-                idx = np.arange(s, s + size) % rows
-                d = jax.tree.map(lambda x, rows_=idx // n: x[rows_], stacked)
-                out = run(genotypes[idx % n], d)
+                r = np.arange(s, s + size) % rows
                 take = min(size, rows - s)
-                flat[s:s + take] = out[:take]
+                vals[s:s + take] = distance(genotypes[r % n],
+                                            jax.tree.map(operator.itemgetter(r // n), stacked))[:take]
                 bar.update(take)
-            vals = flat.reshape(K, n)
         else:
             for k, d in enumerate(dmg):
                 for s in range(0, n, batch):
-                    vals[k, s:s + batch] = run(genotypes[s:s + batch], d)
-                    bar.update(len(genotypes[s:s + batch]))
-    tables = []
-    for k in range(K):
-        out = np.full(archive.num_cells, -np.inf, np.float64)
-        out[filled] = vals[k]
-        tables.append(out)
-    return tables
+                    g = genotypes[s:s + batch]
+                    vals[k * n + s:k * n + s + len(g)] = distance(g, d)
+                    bar.update(len(g))
+    tables = np.full((len(dmg), archive.num_cells), -np.inf, np.float64)
+    tables[:, filled] = vals.reshape(len(dmg), n)
+    return list(tables)
 
 
 def summarize(damage: str, trace: dict, table: np.ndarray, archive: MapElitesArchive,
