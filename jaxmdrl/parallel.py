@@ -18,7 +18,7 @@ them all. Each process must call the mapped function with the same global inputs
 from __future__ import annotations
 
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -263,7 +263,9 @@ def unbatched_cpu_linalg(cholesky: str = "lapack-per-matrix"):
             n = aval.shape[-1]
 
             def loop(x):
-                one = lambda a: linalg.cholesky_p.bind(a, **params)
+                def one(a):
+                    return linalg.cholesky_p.bind(a, **params)
+
                 return jax.lax.map(one, x.reshape(-1, n, n)).reshape(x.shape)
 
             return mlir.lower_fun(loop, multiple_results=False)(ctx, x)

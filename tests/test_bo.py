@@ -196,7 +196,7 @@ def test_vmapped_refit_equals_each_replicate_refitted_alone(x64):
 SEEDS = 10
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bo_runs(problem: str, acq_name: str):
     fn, dim, budget = {"branin": (bo.branin, 2, 60), "hartmann6": (bo.hartmann6, 6, 150)}[problem]
     # UCB: Limbo's alpha = 0.5 in 2-D; in 6-D it is too greedy (5 of 10 seeds stayed on

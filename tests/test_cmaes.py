@@ -174,7 +174,7 @@ def test_bounded_optimum_on_the_boundary():
 
 # --- side by side with pycma --------------------------------------------------------------
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _ours_runner(name, D, restarts="none"):
     # notebooks/cmaes.ipynb runs the IPOP program of this runner, code for code, so that the
     # suite compiles it once (the shared cache): change both together
@@ -194,7 +194,7 @@ _SWITCHED = ("sphere", "ellipsoid", "rosenbrock")
 assert len({SIGMA0[n] for n in _SWITCHED}) == 1
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _switched_runner(D):
     fns = [FUNCS[n] for n in _SWITCHED]
 

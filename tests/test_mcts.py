@@ -145,7 +145,8 @@ def _grid_problem():
         ok = jax.vmap(lambda a: free(s, a)[0])(jnp.arange(4))
         return jax.random.categorical(key, jnp.where(ok, 0.0, -jnp.inf))
 
-    at_goal = lambda s: jnp.all(s[:2] == goal)
+    def at_goal(s):
+        return jnp.all(s[:2] == goal)
     return MCTSProblem(
         propose_action=lambda key, s, k: k % 4,
         sample_outcome=lambda key, s, a: step(s, a),
@@ -195,8 +196,10 @@ def _chain_values(p, gamma, horizon=30):
     def q(s, V):
         step = min(s + 1, _LEN)
         jump = min(s + 3, _LEN)
-        r = lambda t: _GOAL_R if t == _LEN else (_TRAP_R if t == _LEN + 1 else 0.0)
-        v = lambda t: 0.0 if t >= _LEN else V[t]
+        def r(t):
+            return _GOAL_R if t == _LEN else (_TRAP_R if t == _LEN + 1 else 0.0)
+        def v(t):
+            return 0.0 if t >= _LEN else V[t]
         q0 = r(step) + gamma * v(step)
         q1 = p * (r(jump) + gamma * v(jump)) + (1 - p) * (r(_LEN + 1) + gamma * v(_LEN + 1))
         return np.array([q0, q1])
@@ -285,7 +288,9 @@ def test_leaf_value_bootstraps_truncated_rollouts():
 
 def _chain_values_from(s, V, p, gamma):
     step, jump = min(s + 1, _LEN), min(s + 3, _LEN)
-    r = lambda t: _GOAL_R if t == _LEN else 0.0
-    v = lambda t: 0.0 if t >= _LEN else V[t]
+    def r(t):
+        return _GOAL_R if t == _LEN else 0.0
+    def v(t):
+        return 0.0 if t >= _LEN else V[t]
     return np.array([r(step) + gamma * v(step),
                      p * (r(jump) + gamma * v(jump)) + (1 - p) * _TRAP_R])

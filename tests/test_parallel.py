@@ -123,10 +123,9 @@ def test_suite_workers_are_pinned_to_disjoint_cores():
     probe = ("import json, os, sys\n"
              "try:\n    os.sched_setaffinity(0, range(os.cpu_count()))\n"
              "except OSError:\n    pass\n"
-             "before = sorted(os.sched_getaffinity(0)); sys.path.insert(0, %r)\n"
+             f"before = sorted(os.sched_getaffinity(0)); sys.path.insert(0, {here!r})\n"
              "import conftest\n"
-             "print(json.dumps([before, sorted(os.sched_getaffinity(0)), conftest._PINNED]))"
-             % here)
+             "print(json.dumps([before, sorted(os.sched_getaffinity(0)), conftest._PINNED]))")
 
     def affinity(**env):
         base = {k: v for k, v in os.environ.items()

@@ -109,8 +109,9 @@ def test_gp_correction_is_seed_equation_8():
 
     X = np.asarray(rep.descriptors, np.float64)
     prior = np.asarray(rte.to_gp_targets(rep.outcomes, cfg.outcome_scale), np.float64)
-    k = lambda A, B: cfg.signal_variance * np.exp(
-        -0.5 * ((A[:, None] - B[None]) ** 2).sum(-1) / cfg.lengthscale ** 2)
+    def k(A, B):
+        return cfg.signal_variance * np.exp(
+            -0.5 * ((A[:, None] - B[None]) ** 2).sum(-1) / cfg.lengthscale ** 2)
     Xd = X[idx]
     K = k(Xd, Xd) + cfg.noise * np.eye(len(idx))
     Ks = k(X, Xd)

@@ -13,7 +13,7 @@ The ratio rule assumes a positive objective, as IT&E's walking speed is.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +56,7 @@ class BOConfig:
     output: int = static_field(default=0)
     exclude_tried: bool = static_field(default=False)
 
-    def validate(self) -> "BOConfig":
+    def validate(self) -> BOConfig:
         """One-line :class:`~jaxmdrl.utils.UsageError` for settings that make no sense."""
         check(self.max_trials >= 1, f"max_trials must be >= 1, got {self.max_trials}")
         check(0 <= self.num_init <= self.max_trials,

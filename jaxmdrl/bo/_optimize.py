@@ -40,7 +40,7 @@ class Candidates:
     prior_mean: jnp.ndarray
 
     @classmethod
-    def create(cls, points, mask=None, prior_mean=None) -> "Candidates":
+    def create(cls, points, mask=None, prior_mean=None) -> Candidates:
         points = jnp.asarray(points)
         M = points.shape[0]
         mask = jnp.ones(M, bool) if mask is None else jnp.asarray(mask, bool)

@@ -164,7 +164,7 @@ class CMAESConfig:
             return 0
         return int(min(P, max(math.ceil(self.uh_rate * P) + 1, 3)))
 
-    def validate(self) -> "CMAESConfig":
+    def validate(self) -> CMAESConfig:
         check(self.dim >= 1, f"CMA-ES needs dim >= 1, got {self.dim}")
         check(self.lam0 >= 2, f"CMA-ES needs popsize >= 2, got {self.lam0}")
         check(self.restarts in ("none", "ipop", "bipop"),

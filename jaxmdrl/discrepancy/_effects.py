@@ -38,7 +38,7 @@ localisation step tests; the fit itself is by gradient through MJX.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np

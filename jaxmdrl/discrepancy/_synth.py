@@ -9,7 +9,7 @@ recorded ``qpos`` and ``qvel``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import Callable, ClassVar
+from typing import ClassVar
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +30,7 @@ from jaxmdrl.utils import dataclass, full_precision, static_field
 _ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mj_model(asset: str):
     """The native ``mujoco.MjModel`` of ``assets/<asset>.xml`` (cached)."""
     import mujoco
@@ -37,7 +38,7 @@ def mj_model(asset: str):
     return mujoco.MjModel.from_xml_path(os.path.join(_ASSETS, f"{asset}.xml"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mjx_model(asset: str):
     from mujoco import mjx
 

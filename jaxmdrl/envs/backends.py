@@ -54,7 +54,8 @@ import os
 import threading
 from dataclasses import dataclass as _frozen_dataclass
 from dataclasses import field as _field
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import jax
 import jax.numpy as jnp

@@ -44,13 +44,13 @@ ACTION_S = 1.0           # [s], default duration of one action
 DAMAGES = ("none", "left_half", "right_half")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_model() -> mujoco.MjModel:
     """The native ``mujoco.MjModel`` of ``assets/diffdrive.xml`` (cached)."""
     return mujoco.MjModel.from_xml_path(XML_PATH)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mjx_model():
     from mujoco import mjx
 
@@ -191,7 +191,7 @@ def arc_fitness(outcome: jax.Array) -> jax.Array:
     return -jnp.abs(wrap_angle(outcome[..., 2] - 2.0 * jnp.arctan2(outcome[..., 1], outcome[..., 0])))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def descriptor_bounds(action_s: float = ACTION_S) -> tuple[np.ndarray, np.ndarray]:
     """Bounds (low [3], high [3]) of the (dx, dy, dtheta) descriptor: the extremes over a
     dense 61 x 61 sweep of wheel commands of the kinematic model, widened by 5%."""

@@ -49,7 +49,7 @@ import copy
 import functools
 import math
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -127,7 +127,7 @@ FAST_PHYSICS = {"solver_iterations": 3, "ls_iterations": 4, "torso_condim": 1, "
 PHYSICS = ("default", "fast")
 
 
-def physics_config(physics: str = "default", **kwargs) -> "HexapodConfig":
+def physics_config(physics: str = "default", **kwargs) -> HexapodConfig:
     """``HexapodConfig`` of a named physics preset (``"default"``: the XML; ``"fast"``:
     :data:`FAST_PHYSICS`), with other fields from ``kwargs``."""
     check(physics in PHYSICS, f"unknown physics {physics!r}; use one of {PHYSICS}")
@@ -135,7 +135,7 @@ def physics_config(physics: str = "default", **kwargs) -> "HexapodConfig":
 
 
 @functools.lru_cache(maxsize=8)
-def config_model(config: "HexapodConfig") -> mujoco.MjModel:
+def config_model(config: HexapodConfig) -> mujoco.MjModel:
     """The intact ``MjModel`` with the config's physics options applied (cached)."""
     if config.torso_contact:
         m = copy.copy(load_model())

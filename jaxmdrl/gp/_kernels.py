@@ -31,10 +31,10 @@ class Kernel:
         """``k(x_i, x_i)`` for each row of ``X [N, D]`` -> ``[N]``."""
         return jnp.diagonal(self(X, X))
 
-    def __add__(self, other: "Kernel") -> "Sum":
+    def __add__(self, other: Kernel) -> Sum:
         return Sum(self, other)
 
-    def __mul__(self, other: "Kernel") -> "Product":
+    def __mul__(self, other: Kernel) -> Product:
         return Product(self, other)
 
     def stationary_parts(self) -> list:
@@ -146,7 +146,7 @@ class ConstantKernel(Kernel):
     log_value: jnp.ndarray
 
     @classmethod
-    def create(cls, value=1.0, dtype=None) -> "ConstantKernel":
+    def create(cls, value=1.0, dtype=None) -> ConstantKernel:
         return cls(jnp.log(jnp.asarray(value, dtype=dtype or jnp.zeros(()).dtype)))
 
     def __call__(self, X1, X2):

@@ -12,7 +12,7 @@ Outputs are then fitted jointly (shared) or as E independent problems (per outpu
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -65,7 +65,7 @@ class ConstantMean(Mean):
     value: jnp.ndarray
 
     @classmethod
-    def create(cls, num_outputs: int = 1, value=0.0, dtype=None) -> "ConstantMean":
+    def create(cls, num_outputs: int = 1, value=0.0, dtype=None) -> ConstantMean:
         return cls(jnp.broadcast_to(jnp.asarray(value, dtype=dtype or jnp.zeros(()).dtype), (num_outputs,)))
 
     def trainable(self, X, num_outputs: int):

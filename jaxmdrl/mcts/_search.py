@@ -23,7 +23,8 @@ tree and a search of a given config never changes a shape.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, NamedTuple
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -83,9 +84,9 @@ class MCTSProblem(NamedTuple):
     propose_action: Callable[[jax.Array, PyTree, jax.Array], PyTree]
     sample_outcome: Callable[[jax.Array, PyTree, PyTree], PyTree]
     reward: Callable[[PyTree], jax.Array]
-    is_terminal: Optional[Callable[[PyTree], jax.Array]] = None
-    rollout_action: Optional[Callable[[jax.Array, PyTree], PyTree]] = None
-    leaf_value: Optional[Callable[[PyTree], jax.Array]] = None
+    is_terminal: Callable[[PyTree], jax.Array] | None = None
+    rollout_action: Callable[[jax.Array, PyTree], PyTree] | None = None
+    leaf_value: Callable[[PyTree], jax.Array] | None = None
 
 
 @dataclass

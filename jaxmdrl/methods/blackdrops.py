@@ -161,7 +161,7 @@ class BlackDropsConfig:
         if self.phi0 is None:
             object.__setattr__(self, "phi0", tuple(float(v) for v in self.task.PHI_TRUE))
 
-    def validate(self) -> "BlackDropsConfig":
+    def validate(self) -> BlackDropsConfig:
         check(self.prior in PRIORS, f"unknown prior {self.prior!r}; choose one of {PRIORS}")
         check(self.episodes >= 0, "episodes must be >= 0")
         check(self.rollouts >= 1, "rollouts must be >= 1")
@@ -202,7 +202,7 @@ SYSTEM_DEFAULTS = {"cartpole": dict(episodes=4, starts=4, max_evals=12000),
                    "pendubot": dict(episodes=8)}
 
 
-def system_config(task: EpisodicTask, policy=None, **kwargs) -> "BlackDropsConfig":
+def system_config(task: EpisodicTask, policy=None, **kwargs) -> BlackDropsConfig:
     """A :class:`BlackDropsConfig` with the defaults used for ``task``
     (:data:`SYSTEM_DEFAULTS`, then ``kwargs``; None values are dropped, so CLI arguments
     can be passed through)."""

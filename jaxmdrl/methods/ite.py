@@ -27,7 +27,7 @@ Distances are metres covered along +x in ``episode_s`` seconds; speeds are m/s.
 from __future__ import annotations
 
 import operator
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -61,7 +61,7 @@ class ITEConfig:
     episode_s: float = static_field(default=5.0)
     exclude_tried: bool = static_field(default=False)
 
-    def validate(self) -> "ITEConfig":
+    def validate(self) -> ITEConfig:
         """One-line :class:`~jaxmdrl.utils.UsageError` for a setting that makes no sense."""
         check(self.max_trials >= 1, f"max_trials must be >= 1, got {self.max_trials}")
         check(self.stop_ratio > 0, f"stop_ratio must be > 0 (0.9 in the paper; above 1 the "

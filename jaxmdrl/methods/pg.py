@@ -24,7 +24,7 @@ closes over the robot's task, or takes it through ``functools.partial`` inside t
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -38,7 +38,7 @@ O boxes, H x W grid cells, K goals, T actions of a run, B replicates.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -715,7 +715,7 @@ def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
     state, meta, _ = qd.load_archive(archive_path)
     tess = state.archive.tessellation
     low, high = np.asarray(tess.low, np.float32), np.asarray(tess.high, np.float32)
-    low = np.broadcast_to(low, (2,)); high = np.broadcast_to(high, (2,))
+    low, high = np.broadcast_to(low, (2,)), np.broadcast_to(high, (2,))
     filled = np.asarray(state.archive.filled)
     o = hexapod.evaluate_outcome(np.asarray(state.archive.genotypes)[filled], None,
                                  backend=backend, episode_s=episode_s)

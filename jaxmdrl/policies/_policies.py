@@ -81,11 +81,13 @@ class NNPolicy(_PolicyBase):
 
     def unflatten(self, params: jax.Array) -> dict:
         i, h, a = self.input_dim, self.hidden, self.action_dim
-        o = 0
-        w1 = params[o:o + h * i].reshape(h, i); o += h * i
-        b1 = params[o:o + h]; o += h
-        w2 = params[o:o + a * h].reshape(a, h); o += a * h
-        b2 = params[o:o + a]
+        o1 = h * i
+        o2 = o1 + h
+        o3 = o2 + a * h
+        w1 = params[:o1].reshape(h, i)
+        b1 = params[o1:o2]
+        w2 = params[o2:o3].reshape(a, h)
+        b2 = params[o3:o3 + a]
         return {"W1": w1, "b1": b1, "W2": w2, "b2": b2}
 
     @full_precision
@@ -124,10 +126,11 @@ class RBFPolicy(_PolicyBase):
 
     def unflatten(self, params: jax.Array) -> dict:
         k, i, a = self.num_basis, self.input_dim, self.action_dim
-        o = 0
-        c = params[o:o + k * i].reshape(k, i); o += k * i
-        y = params[o:o + k * a].reshape(k, a); o += k * a
-        log_ell = params[o:o + a * i].reshape(a, i)
+        o1 = k * i
+        o2 = o1 + k * a
+        c = params[:o1].reshape(k, i)
+        y = params[o1:o2].reshape(k, a)
+        log_ell = params[o2:o2 + a * i].reshape(a, i)
         return {"C": c, "Y": y, "log_ell": log_ell}
 
     @full_precision

@@ -88,7 +88,7 @@ class CMAMEConfig:
 
     @classmethod
     def cma_mae(cls, threshold_min: float, learning_rate: float = 0.01,
-                **kwargs) -> "CMAMEConfig":
+                **kwargs) -> CMAMEConfig:
         """The paper's CMA-MAE: ``threshold_min`` (the lowest fitness of the domain),
         ``learning_rate`` 0.01, the single-stage improvement ranking and the basic restart
         rule; ``kwargs``: the other fields."""
@@ -104,7 +104,7 @@ class CMAMEConfig:
         """CMA-MAE: a threshold archive beside the elites (``threshold_min`` finite)."""
         return self.threshold_min > -float("inf")
 
-    def validate(self) -> "CMAMEConfig":
+    def validate(self) -> CMAMEConfig:
         check(self.num_emitters >= 1, f"num_emitters must be >= 1, got {self.num_emitters}")
         check(self.emitter_batch >= 2, f"emitter_batch must be >= 2, got {self.emitter_batch}")
         check(self.sigma0 > 0, f"sigma0 must be > 0, got {self.sigma0}")

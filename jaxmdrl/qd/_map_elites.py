@@ -14,7 +14,7 @@ evaluator (native MuJoCo) use ``ask`` / ``tell`` around it, as
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -57,7 +57,7 @@ class MapElitesConfig:
     mutation_rate: float = static_field(default=0.05)
     num_values: int = static_field(default=21)
 
-    def validate(self) -> "MapElitesConfig":
+    def validate(self) -> MapElitesConfig:
         check(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
         check(self.variation in ("isoline", "gaussian", "sampled"),
               f"variation must be 'isoline', 'gaussian' or 'sampled', got {self.variation!r}")
