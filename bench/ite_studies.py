@@ -1,4 +1,4 @@
-"""Three hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
+"""Four hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
 
 ``servo``: does servo strength decide it?
 
@@ -27,10 +27,18 @@ and each damage's 90 % band it replays the gait on the intact robot in MuJoCo C 
 smallest distance between the femur, tibia and foot geoms of neighbouring legs (every 2nd
 step, as the original samples contacts; capped at 5 cm).
 
+``robust``: would a prior that prefers gaits robust to small physical changes rank the bands
+higher? It replays every gait of a map on the intact robot DRAWS times, each time with every
+servo's strength x U(0.8, 1.2) and every tibia x U(0.97, 1.03) (native MuJoCo), prints the
+first band gait's prior rank for the nominal prior and for the mean and the minimum over the
+draws, and runs ``jaxmdrl ite`` on the map whose fitness is the mean (the same gaits, so the
+same oracle tables), writing its JSON to OUT.
+
     python bench/ite_studies.py servo --out DIR [--seed 0] [--evals 32768] 20:2 30:3
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
+    python bench/ite_studies.py robust --out DIR [--draws 4] [MAP.npz]
 """
 
 from __future__ import annotations
@@ -124,6 +132,50 @@ def oracle_robustness(map_path: str, top: int = 30) -> None:
               f"{100 * moved[1]:.1f} cm", flush=True)
 
 
+def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0) -> int:
+    import jax.numpy as jnp
+
+    from jaxmdrl import cli, qd
+    from jaxmdrl.methods import ite
+
+    m = dict(np.load(map_path))
+    filled = np.flatnonzero(np.isfinite(m["fitness"]))
+    g, B = m["genotypes"][filled], filled.size
+    oracle = _oracle_table(map_path)
+    if oracle is None:
+        oracle = {f"leg-{k}": np.full(m["fitness"].shape, -np.inf) for k in range(hexapod.N_LEGS)}
+        for name, tab in oracle.items():
+            tab[filled] = np.asarray(hexapod.evaluate_outcome(g, name, backend="native").forward)
+    rng = np.random.default_rng(seed)
+    dist = np.zeros((draws, B))
+    for k in range(draws):
+        d = hexapod.Damage(
+            leg_removed=jnp.zeros((B, hexapod.N_LEGS)),
+            tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (B, hexapod.N_LEGS)), jnp.float32),
+            joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (B, 3 * hexapod.N_LEGS)), jnp.float32),
+            joint_locked=jnp.zeros((B, 3 * hexapod.N_LEGS)))
+        fit, _, valid = hexapod.evaluate(g, d, backend="native")
+        dist[k] = np.where(np.asarray(valid), np.asarray(fit), 0.0)
+        corr = np.corrcoef(dist[k], m["fitness"][filled])[0, 1]
+        print(f"draw {k}: corr with the map's fitness {corr:.3f}", flush=True)
+    priors = {"map": m["fitness"][filled], "mean": dist.mean(0), "min": dist.min(0)}
+    for label, prior in priors.items():
+        ranks = []
+        for leg in range(hexapod.N_LEGS):
+            dm = oracle[f"leg-{leg}"][filled]
+            ranks.append(int(np.flatnonzero((dm >= 0.9 * dm.max())[np.argsort(-prior)])[0]))
+        print(f"prior {label:>4}: first band gait's rank, legs 0..5: {ranks}", flush=True)
+    os.makedirs(out, exist_ok=True)
+    stem = os.path.join(out, f"robust_prior_{draws}")
+    m["fitness"] = m["fitness"].copy()
+    m["fitness"][filled] = dist.mean(0)
+    np.savez(stem + "_map.npz", **m)
+    state, _, _ = qd.load_archive(stem + "_map.npz")
+    ite.save_oracle_cache(stem + "_map.oracle.npz", state.archive, oracle, "native", 5.0)
+    return cli.main(["ite", "--map", stem + "_map.npz", "--damage", "leg-0..leg-5",
+                     "--seeds", "10", "--backend", "native", "--json", stem + "_ite.json"])
+
+
 def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
     import jax.numpy as jnp
     import mujoco
@@ -189,11 +241,19 @@ def main(argv=None) -> int:
         os.path.dirname(hexapod.__file__), "..", "data", "hexapod_map.npz"))
     lg = sub.add_parser("legs", help="do neighbouring legs ever touch?")
     lg.add_argument("map", nargs="?", default=orc.get_default("map"))
+    rb = sub.add_parser("robust", help="a prior of gaits robust to small physical changes")
+    rb.add_argument("map", nargs="?", default=orc.get_default("map"))
+    rb.add_argument("--out", required=True, help="folder for the map and the ite JSON")
+    rb.add_argument("--draws", type=int, default=4)
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
-    if a.study in ("oracle", "legs"):
+    if a.study in ("oracle", "legs", "robust"):
         if not os.path.exists(a.map):
             ap.error(f"no map at {a.map}")
+        if a.study == "robust":
+            if a.draws < 1:
+                rb.error("--draws must be >= 1")
+            return robust_prior(a.map, a.out, a.draws)
         (oracle_robustness if a.study == "oracle" else leg_gaps)(a.map)
         return 0
     try:
