@@ -17,8 +17,8 @@ import os
 import statistics
 import sys
 import time
-from typing import Any
 from collections.abc import Callable
+from typing import Any
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 

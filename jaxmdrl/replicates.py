@@ -19,8 +19,8 @@ import os
 import signal
 import threading
 import time
-from typing import Any
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import numpy as np

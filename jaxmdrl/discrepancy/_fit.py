@@ -18,8 +18,8 @@ the larger variance is kept. Intervals are value +- 1.96 sd, clipped to the boun
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import optax

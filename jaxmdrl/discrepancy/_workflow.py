@@ -34,8 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
 from collections.abc import Callable
+from typing import Any
 
 import mujoco
 import numpy as np

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import ClassVar
 from collections.abc import Callable
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp

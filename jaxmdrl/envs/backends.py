@@ -52,10 +52,10 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass as _frozen_dataclass
 from dataclasses import field as _field
 from typing import Any
-from collections.abc import Callable, Mapping
 
 import jax
 import jax.numpy as jnp

@@ -23,8 +23,8 @@ tree and a search of a given config never changes a shape.
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
