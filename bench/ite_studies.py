@@ -29,7 +29,8 @@ step, as the original samples contacts; capped at 5 cm).
 
 ``robust``: would a prior that prefers gaits robust to small physical changes rank the bands
 higher? It replays every gait of a map on the intact robot DRAWS times, each time with every
-servo's strength x U(0.8, 1.2) and every tibia x U(0.97, 1.03) (native MuJoCo), prints the
+servo's strength x U(0.8, 1.2) and every tibia x U(0.97, 1.03) (``--backend``, with the
+map's physics), prints the
 first band gait's prior rank for the nominal prior and for the mean and the minimum over the
 draws, and runs ``jaxmdrl ite`` on the map whose fitness is the mean (the same gaits, so the
 same oracle tables), writing its JSON to OUT.
@@ -38,7 +39,7 @@ same oracle tables), writing its JSON to OUT.
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
-    python bench/ite_studies.py robust --out DIR [--draws 4] [MAP.npz]
+    python bench/ite_studies.py robust --out DIR [--draws 4] [--backend mjx] [MAP.npz]
 """
 
 from __future__ import annotations
@@ -132,7 +133,8 @@ def oracle_robustness(map_path: str, top: int = 30) -> None:
               f"{100 * moved[1]:.1f} cm", flush=True)
 
 
-def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0) -> int:
+def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
+                 backend: str = "native") -> int:
     import jax.numpy as jnp
 
     from jaxmdrl import cli, qd
@@ -141,11 +143,17 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0) -> int:
     m = dict(np.load(map_path))
     filled = np.flatnonzero(np.isfinite(m["fitness"]))
     g, B = m["genotypes"][filled], filled.size
-    oracle = _oracle_table(map_path)
+    state, meta, _ = qd.load_archive(map_path)
+    physics = meta.get("physics", "default")
+    oracle = _oracle_table(map_path) if backend == "native" else None
+    if oracle is None:   # the map's own cache (MAP.oracle.npz), as `jaxmdrl ite` writes it
+        oracle = ite.load_oracle_cache(os.path.splitext(map_path)[0] + ".oracle.npz",
+                                       state.archive, backend, 5.0) or None
     if oracle is None:
         oracle = {f"leg-{k}": np.full(m["fitness"].shape, -np.inf) for k in range(hexapod.N_LEGS)}
         for name, tab in oracle.items():
-            tab[filled] = np.asarray(hexapod.evaluate_outcome(g, name, backend="native").forward)
+            tab[filled] = np.asarray(hexapod.evaluate(g, name, backend=backend,
+                                                      physics=physics)[0])
     rng = np.random.default_rng(seed)
     dist = np.zeros((draws, B))
     for k in range(draws):
@@ -154,7 +162,7 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0) -> int:
             tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (B, hexapod.N_LEGS)), jnp.float32),
             joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (B, 3 * hexapod.N_LEGS)), jnp.float32),
             joint_locked=jnp.zeros((B, 3 * hexapod.N_LEGS)))
-        fit, _, valid = hexapod.evaluate(g, d, backend="native")
+        fit, _, valid = hexapod.evaluate(g, d, backend=backend, physics=physics)
         dist[k] = np.where(np.asarray(valid), np.asarray(fit), 0.0)
         corr = np.corrcoef(dist[k], m["fitness"][filled])[0, 1]
         print(f"draw {k}: corr with the map's fitness {corr:.3f}", flush=True)
@@ -171,9 +179,9 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0) -> int:
     m["fitness"][filled] = dist.mean(0)
     np.savez(stem + "_map.npz", **m)
     state, _, _ = qd.load_archive(stem + "_map.npz")
-    ite.save_oracle_cache(stem + "_map.oracle.npz", state.archive, oracle, "native", 5.0)
+    ite.save_oracle_cache(stem + "_map.oracle.npz", state.archive, oracle, backend, 5.0)
     return cli.main(["ite", "--map", stem + "_map.npz", "--damage", "leg-0..leg-5",
-                     "--seeds", "10", "--backend", "native", "--json", stem + "_ite.json"])
+                     "--seeds", "10", "--backend", backend, "--json", stem + "_ite.json"])
 
 
 def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
@@ -245,6 +253,8 @@ def main(argv=None) -> int:
     rb.add_argument("map", nargs="?", default=orc.get_default("map"))
     rb.add_argument("--out", required=True, help="folder for the map and the ite JSON")
     rb.add_argument("--draws", type=int, default=4)
+    rb.add_argument("--backend", choices=("native", "mjx"), default="native",
+                    help="simulator of the replays (a map's oracle tables are per backend)")
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     if a.study in ("oracle", "legs", "robust"):
@@ -253,7 +263,7 @@ def main(argv=None) -> int:
         if a.study == "robust":
             if a.draws < 1:
                 rb.error("--draws must be >= 1")
-            return robust_prior(a.map, a.out, a.draws)
+            return robust_prior(a.map, a.out, a.draws, backend=a.backend)
         (oracle_robustness if a.study == "oracle" else leg_gaps)(a.map)
         return 0
     try:
