@@ -40,6 +40,13 @@ same oracle tables), writing its JSON to OUT.
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
     python bench/ite_studies.py robust --out DIR [--draws 4] [--backend mjx] [MAP.npz]
+    python bench/ite_studies.py robust --build --out DIR [--draws 4] [--evals 262144]
+                                       [--batch 4096] [--seed 0]
+
+``robust --build`` (MJX, a GPU) builds the maps instead of re-ranking one: for a seed, a map
+with the command's own recipe (iso+line-DD, ``--physics fast``) and one whose every gait is
+scored on DRAWS fixed perturbed robots (mean distance, mean duty factors, valid only if all
+are), with the same seed, budget of gaits and batch; then ``jaxmdrl ite`` on both.
 """
 
 from __future__ import annotations
@@ -184,6 +191,60 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
                      "--seeds", "10", "--backend", backend, "--json", stem + "_ite.json"])
 
 
+def robust_maps(out: str, draws: int, evals: int, batch: int, seed: int) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmdrl import cli, qd
+    from jaxmdrl.commands.map_elites import TASKS
+
+    os.makedirs(out, exist_ok=True)
+    spec, physics = TASKS["hexapod-duty"], "fast"
+    stem = os.path.join(out, f"s{seed}_{evals}")
+    common = ["--evals", str(evals), "--batch", str(batch), "--seed", str(seed),
+              "--backend", "mjx", "--physics", physics, "--no-progress"]
+    rc = cli.main(["map-elites", "--task", "hexapod-duty", *common,
+                   "--out", stem + "_nominal.npz", "--json", stem + "_nominal_map.json"])
+    if rc:
+        return rc
+    rng = np.random.default_rng(1000 + seed)
+    pert = hexapod.Damage(
+        leg_removed=jnp.zeros((draws, hexapod.N_LEGS)),
+        tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (draws, hexapod.N_LEGS)), jnp.float32),
+        joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (draws, 3 * hexapod.N_LEGS)), jnp.float32),
+        joint_locked=jnp.zeros((draws, 3 * hexapod.N_LEGS)))
+    fn = hexapod.evaluate_fn(hexapod.physics_config(physics, episode_s=spec["episode_s"]),
+                             batch_damage=True)
+
+    def evaluate(genotypes):   # every gait on each of the fixed perturbed robots
+        B = genotypes.shape[0]
+        o = fn(jnp.tile(genotypes, (draws, 1)), jax.tree.map(lambda x: jnp.repeat(x, B, 0), pert))
+        ok = o.valid.reshape(draws, B).all(0)
+        dist = jnp.where(ok, o.forward.reshape(draws, B).mean(0), 0.0)
+        return dist, o.duty.reshape(draws, B, -1).mean(0), ok
+
+    tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
+    config = qd.MapElitesConfig(batch_size=batch, qd_offset=spec["qd_offset"])
+    meta = {"task": "hexapod-duty", "episode_s": spec["episode_s"], "seed": seed,
+            "backend": "mjx", "env_task": "duty", "physics": physics,
+            "command": f"ite_studies robust --build --draws {draws} (seed {seed})"}
+    res = qd.run_map_elites(jax.random.key(seed), qd.map_elites_init(tess, hexapod.GENOTYPE_DIM),
+                            config, evaluate, max(1, -(-evals // batch)), chunk=20,
+                            checkpoint=stem + "_robust.npz", progress=False, meta=meta)
+    m = qd.archive_metrics(res.state.archive, spec["qd_offset"])
+    cells = int(np.sum(np.asarray(res.state.archive.filled)))
+    print(f"robust map: {int(res.state.evals)} gaits x {draws} robots, {cells} cells, "
+          f"max fitness {float(m['max_fitness']):.3f}", flush=True)
+    for kind in ("nominal", "robust"):
+        print(f"--- IT&E on the {kind} map", flush=True)
+        rc = cli.main(["ite", "--map", f"{stem}_{kind}.npz", "--damage", "leg-0..leg-5",
+                       "--seeds", "10", "--backend", "mjx", "--no-progress",
+                       "--json", f"{stem}_{kind}_ite.json"])
+        if rc:
+            return rc
+    return 0
+
+
 def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
     import jax.numpy as jnp
     import mujoco
@@ -255,6 +316,11 @@ def main(argv=None) -> int:
     rb.add_argument("--draws", type=int, default=4)
     rb.add_argument("--backend", choices=("native", "mjx"), default="native",
                     help="simulator of the replays (a map's oracle tables are per backend)")
+    rb.add_argument("--build", action="store_true",
+                    help="build a nominal and a robust map (MJX, fast physics) and compare")
+    rb.add_argument("--evals", type=int, default=262144, help="--build: gaits per map")
+    rb.add_argument("--batch", type=int, default=4096, help="--build: gaits per iteration")
+    rb.add_argument("--seed", type=int, default=0)
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     if a.study in ("oracle", "legs", "robust"):
@@ -263,6 +329,8 @@ def main(argv=None) -> int:
         if a.study == "robust":
             if a.draws < 1:
                 rb.error("--draws must be >= 1")
+            if a.build:
+                return robust_maps(a.out, a.draws, a.evals, a.batch, a.seed)
             return robust_prior(a.map, a.out, a.draws, backend=a.backend)
         (oracle_robustness if a.study == "oracle" else leg_gaps)(a.map)
         return 0
