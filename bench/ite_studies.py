@@ -140,9 +140,20 @@ def oracle_robustness(map_path: str, top: int = 30) -> None:
               f"{100 * moved[1]:.1f} cm", flush=True)
 
 
+def perturbed_robots(rng: np.random.Generator, n: int) -> hexapod.Damage:
+    """n slightly changed intact robots: every servo's strength x U(0.8, 1.2), every tibia
+    x U(0.97, 1.03)."""
+    import jax.numpy as jnp
+
+    legs, joints = hexapod.N_LEGS, 3 * hexapod.N_LEGS
+    return hexapod.Damage(leg_removed=jnp.zeros((n, legs)),
+                          tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (n, legs)), jnp.float32),
+                          joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (n, joints)), jnp.float32),
+                          joint_locked=jnp.zeros((n, joints)))
+
+
 def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
                  backend: str = "native") -> int:
-    import jax.numpy as jnp
 
     from jaxmdrl import cli, qd
     from jaxmdrl.methods import ite
@@ -163,13 +174,9 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
                                                       physics=physics)[0])
     rng = np.random.default_rng(seed)
     dist = np.zeros((draws, B))
-    for k in range(draws):
-        d = hexapod.Damage(
-            leg_removed=jnp.zeros((B, hexapod.N_LEGS)),
-            tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (B, hexapod.N_LEGS)), jnp.float32),
-            joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (B, 3 * hexapod.N_LEGS)), jnp.float32),
-            joint_locked=jnp.zeros((B, 3 * hexapod.N_LEGS)))
-        fit, _, valid = hexapod.evaluate(g, d, backend=backend, physics=physics)
+    for k in range(draws):   # each gait on its own changed robot, a new one each draw
+        fit, _, valid = hexapod.evaluate(g, perturbed_robots(rng, B), backend=backend,
+                                         physics=physics)
         dist[k] = np.where(np.asarray(valid), np.asarray(fit), 0.0)
         corr = np.corrcoef(dist[k], m["fitness"][filled])[0, 1]
         print(f"draw {k}: corr with the map's fitness {corr:.3f}", flush=True)
@@ -208,11 +215,7 @@ def robust_maps(out: str, draws: int, evals: int, batch: int, seed: int) -> int:
     if rc:
         return rc
     rng = np.random.default_rng(1000 + seed)
-    pert = hexapod.Damage(
-        leg_removed=jnp.zeros((draws, hexapod.N_LEGS)),
-        tibia_scale=jnp.asarray(rng.uniform(0.97, 1.03, (draws, hexapod.N_LEGS)), jnp.float32),
-        joint_gain=jnp.asarray(rng.uniform(0.8, 1.2, (draws, 3 * hexapod.N_LEGS)), jnp.float32),
-        joint_locked=jnp.zeros((draws, 3 * hexapod.N_LEGS)))
+    pert = perturbed_robots(rng, draws)   # the same changed robots for every gait
     fn = hexapod.evaluate_fn(hexapod.physics_config(physics, episode_s=spec["episode_s"]),
                              batch_damage=True)
 
