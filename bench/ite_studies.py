@@ -154,7 +154,6 @@ def perturbed_robots(rng: np.random.Generator, n: int) -> hexapod.Damage:
 
 def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
                  backend: str = "native") -> int:
-
     from jaxmdrl import cli, qd
     from jaxmdrl.methods import ite
 
@@ -168,10 +167,9 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
         oracle = ite.load_oracle_cache(os.path.splitext(map_path)[0] + ".oracle.npz",
                                        state.archive, backend, 5.0) or None
     if oracle is None:
-        oracle = {f"leg-{k}": np.full(m["fitness"].shape, -np.inf) for k in range(hexapod.N_LEGS)}
-        for name, tab in oracle.items():
-            tab[filled] = np.asarray(hexapod.evaluate(g, name, backend=backend,
-                                                      physics=physics)[0])
+        names = [f"leg-{k}" for k in range(hexapod.N_LEGS)]
+        oracle = dict(zip(names, ite.oracle_tables(state.archive, names, backend,
+                                                   physics=physics)))
     rng = np.random.default_rng(seed)
     dist = np.zeros((draws, B))
     for k in range(draws):   # each gait on its own changed robot, a new one each draw
@@ -189,8 +187,7 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
         print(f"prior {label:>4}: first band gait's rank, legs 0..5: {ranks}", flush=True)
     os.makedirs(out, exist_ok=True)
     stem = os.path.join(out, f"robust_prior_{draws}")
-    m["fitness"] = m["fitness"].copy()
-    m["fitness"][filled] = dist.mean(0)
+    m["fitness"][filled] = dist.mean(0)   # the same gaits: the oracle tables still apply
     np.savez(stem + "_map.npz", **m)
     state, _, _ = qd.load_archive(stem + "_map.npz")
     ite.save_oracle_cache(stem + "_map.oracle.npz", state.archive, oracle, backend, 5.0)
@@ -227,6 +224,7 @@ def robust_maps(out: str, draws: int, evals: int, batch: int, seed: int) -> int:
         return dist, o.duty.reshape(draws, B, -1).mean(0), ok
 
     tess = qd.grid_tessellation(spec["shape"], spec["low"], spec["high"])
+    # the map-elites command's recipe: its variation defaults are MapElitesConfig's
     config = qd.MapElitesConfig(batch_size=batch, qd_offset=spec["qd_offset"])
     meta = {"task": "hexapod-duty", "episode_s": spec["episode_s"], "seed": seed,
             "backend": "mjx", "env_task": "duty", "physics": physics,
