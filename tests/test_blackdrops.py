@@ -109,7 +109,12 @@ def test_policy_observation_noise_in_rollouts_matches_the_system():
         jax.random.key(12), state)
     _, post, _ = jax.jit(lambda k, s: bd.fit_model(k, cfg, s))(jax.random.key(13), state)
     sd = np.asarray(bd.observation_noise_sd(cfg, post))
-    np.testing.assert_allclose(sd[:2], task.obs_noise, rtol=0.5)
+    sd_change = np.sqrt(np.exp(np.asarray(post.params.log_noise, np.float64)))
+    np.testing.assert_allclose(sd, sd_change / np.sqrt(2.0), rtol=1e-6)  # PILCO's halving
+    # one 4-s episode estimates the noise to 11-24 % (seeds 11-13); without the halving the
+    # positions' sd would be 57-76 % above the system's
+    np.testing.assert_allclose(sd[:2], task.obs_noise, rtol=0.3)
+    assert np.all(np.abs(sd_change[:2] / task.obs_noise - 1.0) > 0.4)
     for off in (cfg.replace(policy_obs_noise=False), cfg.replace(stochastic=False)):
         assert np.all(np.asarray(bd.observation_noise_sd(off, post)) == 0.0)
 

@@ -382,10 +382,13 @@ def test_64_replicates_vmapped_compile_once():
     res2 = fn(jax.random.split(jax.random.key(11), 64), x0)
     assert fn._cache_size() == 1
     assert bool(jnp.all(res1.reached)) and bool(jnp.all(res2.reached))
-    assert not np.array_equal(np.asarray(res1.evals), np.asarray(res2.evals)) or \
-        not np.array_equal(np.asarray(res1.best_x), np.asarray(res2.best_x))
+    # the replicates are independent runs: other keys, other runs, and no two runs alike
+    assert not np.array_equal(np.asarray(res1.best_x), np.asarray(res2.best_x))
+    assert len({tuple(x) for x in np.asarray(res1.best_x).tolist()}) == 64
+    # and each is a faithful CMA-ES: the median over the 64 against pycma's on the same case
     med = float(np.median(np.asarray(res1.evals)))
-    assert 900 <= med <= 2000  # pycma's median on this case is ~1,400
+    peer, peer_all = _pycma_median("sphere", 10)
+    assert peer / 1.5 <= med <= 1.5 * peer, (med, peer_all)
 
 
 # --- the long pycma references last (they run in the workers meanwhile) ------------------

@@ -298,7 +298,14 @@ def test_evaluate_interface(damaged_batch):
     np.testing.assert_array_equal(np.asarray(fit), np.asarray(o.forward))
     np.testing.assert_array_equal(np.asarray(desc), np.asarray(o.duty))
     fit, desc, valid = H.evaluate(g[:2], "leg-0", backend="native", episode_s=3.0, task="xy")
-    assert desc.shape == (2, 2) and bool(jnp.all(fit <= 0))
+    ox = H.evaluate_outcome(g[:2], "leg-0", backend="native", episode_s=3.0)
+    np.testing.assert_array_equal(np.asarray(desc), np.asarray(ox.xy))
+    np.testing.assert_array_equal(np.asarray(ox.xy)[:, 0], np.asarray(ox.forward))
+    # the RTE arc criterion of the final pose, in float64: -|wrap(yaw - 2 atan2(y, x))|
+    x, y = np.asarray(ox.xy, np.float64).T
+    turn = np.asarray(ox.yaw, np.float64) - 2.0 * np.arctan2(y, x)
+    np.testing.assert_allclose(np.asarray(fit), -np.abs(np.arctan2(np.sin(turn), np.cos(turn))),
+                               atol=1e-5)
     with pytest.raises(UsageError):
         H.evaluate(np.zeros((3, 35)))
     with pytest.raises(UsageError):

@@ -152,10 +152,8 @@ def test_host_loop_and_vmapped_replicates_equal_the_jitted_loop():
     rep = ite.adapt_replicates(keys(), archive, tables, config)
     assert len({tuple(np.asarray(rep["y"][0, s])) for s in range(3)}) == 3  # seeds differ
     for d, s in ((0, 0), (1, 2)):
-        if True:
-            _, tr = _adapt(keys()[d, s], archive, tables[d], config)
-            np.testing.assert_array_equal(np.asarray(rep["index"][d, s]),
-                                          np.asarray(tr["index"]))
+        _, tr = _adapt(keys()[d, s], archive, tables[d], config)
+        np.testing.assert_array_equal(np.asarray(rep["index"][d, s]), np.asarray(tr["index"]))
     # the host loop: trials evaluated outside jit (a genotype in, a distance out)
     lookup = {tuple(g): float(t) for g, t in zip(genotypes, table)}
     _, host = ite.adapt_host(keys()[0, 0], archive, lambda g: lookup[tuple(g)], config)
@@ -279,7 +277,7 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
     good, not the best, gait; given all 15 trials without the stop rule it still reaches
     only 0.79 and 0.64 of the oracle for legs 1 and 2.
     """
-    from jaxmdrl.commands.ite import user_oracle_path
+    from jaxmdrl.commands.ite import acceptance_misses, user_oracle_path
 
     assert SHIPPED
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))  # a GPU's MJX oracle lands here
@@ -296,6 +294,7 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
     rng = np.random.default_rng(0)
     assert [s["damage"] for s in res["summaries"]] == [f"leg-{k}" for k in range(6)]
     assert len(res["replicates"]) == 60
+    verdicts = []
     for s in res["summaries"]:
         table = tables[s["damage"]]
         assert s["oracle_speed"] == pytest.approx(np.max(table) / 5.0)
@@ -318,6 +317,12 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
         if table[best_intact] < 0.5 * intact[best_intact]:
             assert found >= 1.5 * table[best_intact], s
         assert s["ratio_to_oracle_median"] >= 0.6, s
+        # the verdict the command prints, against the issue's three conditions read directly
+        assert s["beats_baseline"] == bool(found > table[best_intact])
+        met = found >= 0.9 * np.max(table) and s["trials_median"] <= 15 and \
+            found > table[best_intact]
+        verdicts.append(met)
+        assert (acceptance_misses(s) == []) == met, s
         # the prior diagnostics, against a direct NumPy reading of the two tables
         band = filled & (table >= 0.9 * np.max(table))
         assert s["oracle_band_size"] == band.sum() >= 1
@@ -326,6 +331,7 @@ def test_ite_recovers_from_each_single_leg_removal(tmp_path, capsys, monkeypatch
         assert s["prior_damaged_corr"] == pytest.approx(
             np.corrcoef(intact[filled], table[filled])[0, 1], abs=1e-9)
     assert sum(s["ratio_to_oracle_median"] >= 0.9 for s in res["summaries"]) >= 3
+    assert res["all_accepted"] == all(verdicts)
     # the demo: online native trials, every trial printed, a plot saved
     plot = tmp_path / "demo.png"
     assert cli_main(["demo", "--damage", "leg-2", "--plot", str(plot)]) == 0

@@ -7,6 +7,8 @@ import glob
 import os
 
 import jax
+import nbclient
+import nbformat
 import pytest
 
 # notebooks compiled with XLA's full optimisation, like the test file they share programs with
@@ -36,8 +38,6 @@ def _kernel_env(name: str, fast_compile: bool):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[os.path.basename(p) for p in NOTEBOOKS])
 def test_notebook_executes(path, tmp_path, xla_effort):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
     nb = nbformat.read(path, as_version=4)
     os.environ["JAXMDRL_SMALL"] = "1"
     client = nbclient.NotebookClient(
