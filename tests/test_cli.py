@@ -99,9 +99,11 @@ def test_plot_files_are_drawn_without_changing_the_callers_matplotlib(tmp_path, 
                          path=np.array([[[0.0, -0.5], [0.3, 0.0], [0.5, 0.5], [0.0, 0.0]]]))
     rte.plot_paths(str(tmp_path / "rte.png"), world, [st, st], ["a", "b"])
     assert matplotlib.get_backend() == "svg" and plt.get_fignums() == []
-    sizes = [plt.imread(p).shape[:2] for p in [str(tmp_path / "bd.png"), *figs,
-                                               str(tmp_path / "rte.png")]]
-    assert sizes == [(480, 720), (480, 720), (480, 720), (462, 924)]  # inches x dpi
+    images = [plt.imread(p) for p in [str(tmp_path / "bd.png"), *figs, str(tmp_path / "rte.png")]]
+    assert [im.shape[:2] for im in images] == [(480, 720), (480, 720), (480, 720), (462, 924)]
+    for im in images:   # the data are drawn: coloured pixels (axes and text are grey)
+        rgb = im[..., :3]
+        assert np.mean(rgb.max(-1) - rgb.min(-1) > 0.3) > 1e-3
 
 
 def test_mjx_imports_quietly_where_stdout_is_a_python_object():

@@ -451,6 +451,12 @@ def test_cli_end_to_end(tmp_path, svg_backend):
     # 12 x 2.2 in per dof (slider, hinge) at 90 dpi
     assert plt.imread(str(out / "trajectories.png")).shape[:2] == (396, 1080)
     # the data the command generated reloads and matches the model
-    dc.load_measured(str(out / "synthetic.npz"), m2)
+    meas = dc.load_measured(str(out / "synthetic.npz"), m2)
+    raw = np.load(out / "synthetic.npz")
+    assert meas.qpos.shape == (14, 160, m2.nq) and meas.ctrl.shape == (14, 160, m2.nu)
+    for k in ("qpos", "qvel", "ctrl"):
+        np.testing.assert_array_equal(getattr(meas, k), raw[k])
+    assert meas.n_sub * m2.opt.timestep == pytest.approx(meas.dt)
+    assert np.abs(raw["ctrl"]).max() > 5.0   # the commands reach past the hidden limit
     summ = json.loads((tmp_path / "s.json").read_text())
     assert summ["command"] == "discrepancy" and summ["summary"]["verdict"] == "explained"

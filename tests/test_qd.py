@@ -636,7 +636,7 @@ def test_cma_mae_arm_matches_pyribs():
     cov, score = np.mean(ours, axis=0)
     cov_ref, score_ref = np.mean(theirs, axis=0)
     assert cov >= cov_ref - 0.02, (ours, theirs)
-    assert score >= score_ref - 0.25 * abs(score_ref), (ours, theirs)
+    assert score >= score_ref - 0.1 * abs(score_ref), (ours, theirs)
 
 
 def test_cma_me_arm_100d_matches_ribs_and_beats_map_elites():
