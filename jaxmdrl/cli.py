@@ -3,7 +3,9 @@
 Each subcommand lives in its own module of :mod:`jaxmdrl.commands` and defines
 ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``. Modules are
 discovered, so adding a command is adding a file. Bad input raises
-:class:`jaxmdrl.utils.UsageError`; the command prints its one line and exits with 2.
+:class:`jaxmdrl.utils.UsageError`; the command prints its one line and exits with 2. A
+module's ``OUTPUTS`` (``{dest: "file" | "dir" | "plot"}``) names the paths it writes; they
+are checked before the command runs, so a bad one costs no work.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import pkgutil
 import sys
 
 from jaxmdrl import __version__
-from jaxmdrl.utils import UsageError, use_compilation_cache
+from jaxmdrl.utils import UsageError, check_output, use_compilation_cache
 
 
 def _command_modules():
@@ -48,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _outputs=getattr(mod, "OUTPUTS", {}))
         parser.commands[mod.NAME] = p
     return parser
 
@@ -68,8 +70,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        for dest, kind in getattr(args, "_outputs", {}).items():  # before any work
+            check_output(getattr(args, dest), "--" + dest.replace("_", "-"), kind)
         code = args._run(args)
     except UsageError as exc:
+        print(f"jaxmdrl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # a file the checks could not foresee: one line, not a traceback
         print(f"jaxmdrl {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

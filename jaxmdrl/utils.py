@@ -133,10 +133,43 @@ def device_description() -> str:
     return f"{dev.platform}: {getattr(dev, 'device_kind', str(dev))}"
 
 
+def check_output(path: str | None, flag: str, kind: str = "file") -> None:
+    """Refuse, before any work, an output path the command could not write at the end.
+
+    ``kind``: "file" (a file; its folder is created), "dir" (a folder, created) or "plot" (an
+    image file whose extension matplotlib can write). One line naming ``flag`` otherwise."""
+    if path is None:
+        return
+    if kind == "dir":
+        check(not os.path.isfile(path), f"{flag} {path!r} is a file; give a folder (created "
+                                        "if missing)")
+        folder = path
+    else:
+        check(not os.path.isdir(path), f"{flag} {path!r} is a folder; give a file name")
+        folder = os.path.dirname(os.path.abspath(path))
+        ext = os.path.splitext(path)[1].lower().lstrip(".")
+        if kind == "plot" and ext:
+            from matplotlib.backend_bases import FigureCanvasBase
+
+            types = sorted(FigureCanvasBase.get_supported_filetypes())
+            check(ext in types, f"{flag} {path!r}: matplotlib cannot write .{ext} images; "
+                                f"use one of {', '.join('.' + t for t in types)}")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{flag} {path!r}: cannot write in {folder!r} ({exc.strerror}); "
+                         "choose a writable folder") from None
+
+
 def _atomic_write(path: str, write) -> None:
     directory = os.path.dirname(os.path.abspath(path)) or "."
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 -> what open() would have given
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)

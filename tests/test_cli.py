@@ -55,6 +55,55 @@ def test_a_bad_argument_is_one_line_from_the_command_that_has_it(capsys):
         assert err[0].endswith(f"(see `{prog} --help`)"), err
 
 
+def test_bad_paths_and_values_are_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """Outputs that could not be written at the end, a map given as the oracle cache, values
+    no model can take, a mistyped checkpoint and a repertoire of the wrong kind: one line,
+    exit 2, before anything runs, and no file is touched."""
+    from jaxmdrl.cli import main
+    from jaxmdrl.commands.ite import shipped_map_path
+    from jaxmdrl.utils import write_json_atomic
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "afile").write_text("not a folder")
+    shipped = open(shipped_map_path(), "rb").read()
+    (tmp_path / "m.npz").write_bytes(shipped)
+    cart = os.path.join(os.path.dirname(shipped_map_path()), "..", "envs", "assets", "cartpole.xml")
+    disc = ["discrepancy", "--model", cart, "--out", "o", "--synthesize"]
+    cases = [
+        (["ite", "--json", "adir"], "--json 'adir' is a folder"),
+        (["rte", "--backend", "kinematic", "--json", "/proc/r.json"], "cannot write in '/proc'"),
+        (["demo", "--plot", "gait.plot"], "matplotlib cannot write .plot images"),
+        (disc[:-3] + ["--out", "afile", "--synthesize", "armature:joint:slider=0.1"],
+         "--out 'afile' is a file"),
+        (["pgella", "--npz", "adir"], "--npz 'adir' is a folder"),
+        (["ite", "--oracle-cache", "m.npz", "--damage", "leg-0"], "'m.npz' is not an oracle cache"),
+        (["ite", "--oracle-cache", "afile", "--damage", "leg-0"], "'afile' is not an .npz"),
+        (disc + ["body_mass:body:cart=-5"], "the value must be >= 0.0005 kg"),
+        (disc + ["armature:joint:nosuch=0.1"], "unknown target 'joint:nosuch'"),
+        (["pgella", "--resume", "--checkpoint", "nosuch.npz"], "--resume: no checkpoint at"),
+        (["blackdrops", "--resume", "--checkpoint", "nosuch.npz"], "--resume: no checkpoint at"),
+        (["rte", "--robot", "hexapod", "--repertoire", "m.npz"], "is not a hexapod-xy repertoire"),
+        (["ite", "--damage", "leg-7"], "leg-K takes K in 0..5"),
+        (["ite", "--seeds", "0"], "--seeds must be >= 1, got 0"),
+    ]
+    for argv, says in cases:
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        out = capsys.readouterr()
+        err = out.err.strip().splitlines()
+        assert len(err) == 1 and says in err[0] and err[0].startswith(f"jaxmdrl {argv[0]}: error: "), \
+            (argv, err)
+        assert "synthesising" not in out.out   # refused before the work began
+    assert (tmp_path / "m.npz").read_bytes() == shipped     # the map was not overwritten
+    assert (tmp_path / "afile").read_text() == "not a folder"
+    # what the commands write is readable by others, as open() would make it (not mkstemp's 0600)
+    write_json_atomic(str(tmp_path / "x.json"), {"a": 1})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(tmp_path / "x.json").st_mode & 0o777 == 0o666 & ~umask
+
+
 def test_an_orphan_compiled_program_no_longer_stops_the_suite_cache_from_writing(tmp_path):
     """One ``-cache`` file without its ``-atime`` (a run killed between JAX's two writes)
     makes every later write of JAX's LRU cache fail; conftest drops such orphans first."""

@@ -13,6 +13,8 @@ import os
 
 NAME = "blackdrops"
 HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"checkpoint": "file", "json": "file", "plot": "plot"}
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
@@ -127,8 +129,11 @@ def run(args) -> int:
     # what a checkpoint must have been written with (checked before anything compiles)
     settings = json.loads(json.dumps(dict(config_doc, seed=args.seed)))
     check(not args.resume or args.checkpoint, "--resume needs --checkpoint PATH")
+    check(not args.resume or os.path.exists(args.checkpoint),
+          f"--resume: no checkpoint at {args.checkpoint!r} (check the path, or drop --resume "
+          "to start a new run)")
     saved = None
-    if args.resume and os.path.exists(args.checkpoint):
+    if args.resume:
         saved = load_npz(args.checkpoint, required=("meta", "episodes_done", "timings"))
         check_same_settings(args.checkpoint, json.loads(str(saved["meta"])), settings)
     driver = bd.ReplicatedRun(config, jax.random.key(args.seed), args.replicates)

@@ -14,6 +14,8 @@ import time
 
 NAME = "demo"
 HELP = "IT&E damage recovery on the hexapod from the shipped map (< 3 min on a CPU)"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"plot": "plot"}
 
 
 def add_arguments(p) -> None:
@@ -27,18 +29,14 @@ def run(args) -> int:
     import jax
     import numpy as np
 
-    from jaxmdrl import qd
-    from jaxmdrl.commands.ite import shipped_map_path, shipped_oracle_path
+    from jaxmdrl.commands.ite import load_duty_map, shipped_map_path, shipped_oracle_path
     from jaxmdrl.envs import hexapod
     from jaxmdrl.methods import ite
-    from jaxmdrl.utils import check
 
     t_start = time.perf_counter()
     path = args.map or shipped_map_path()
-    state, meta, _ = qd.load_archive(path)
+    state, meta = load_duty_map(path)
     archive = state.archive
-    check(archive.genotypes.shape[-1] == hexapod.GENOTYPE_DIM,
-          f"{path!r} is not a hexapod-duty map")
     damage = hexapod.damage_from_name(args.damage)
     episode_s = float(meta.get("episode_s", 5.0))
     config = ite.ITEConfig(episode_s=episode_s)

@@ -18,6 +18,8 @@ import time
 
 NAME = "discrepancy"
 HELP = "name the effect a MuJoCo model misses from measured trajectories; write the corrected model"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"out": "dir", "json": "file"}
 
 
 def add_arguments(p) -> None:
@@ -90,15 +92,19 @@ def run(args) -> int:
             check(e in dc.EFFECT_NAMES,
                   f"--effects: unknown effect {e!r}; choose from {list(dc.EFFECT_NAMES)}")
     if effects and args.data is None:
+        check(args.trajectories >= 2 and args.steps >= 3,
+              f"--synthesize needs --trajectories >= 2 (got {args.trajectories}) and --steps >= 3 "
+              f"(got {args.steps}): some trajectories are held out, and a replay needs steps")
         lib = dc.build_library(m)
-        for name, target, _ in effects:
-            lib.find(name, target)  # one-line error for an effect that does not apply
+        for name, target, value in effects:
+            c = lib.find(name, target)  # one-line error for an effect that does not apply
+            check(value >= c.lower, f"--synthesize {name}:{target}={value:g}: the value must "
+                                    f"be >= {c.lower:g} {c.unit}")
     if args.data is not None:
         meas = dc.load_measured(args.data, m)
     else:
         say(f"synthesising {args.trajectories} trajectories x {args.steps} samples with native "
             f"MuJoCo, hidden: {effects}")
-        check(args.trajectories >= 2 and args.steps >= 3, "--trajectories >= 2 and --steps >= 3")
         data = dc.synthesize(args.model, effects, N=args.trajectories, T=args.steps, dt=args.dt,
                              qpos_noise=args.noise[0], qvel_noise=args.noise[1], seed=args.seed)
         os.makedirs(args.out, exist_ok=True)

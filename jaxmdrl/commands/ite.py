@@ -15,6 +15,8 @@ import time
 
 NAME = "ite"
 HELP = "adapt a damaged hexapod with IT&E (map-based Bayesian optimisation)"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"json": "file"}
 
 
 def shipped_map_path() -> str:
@@ -42,6 +44,20 @@ def oracle_cache_paths(map_path: str | None, oracle_cache: str | None) -> tuple[
         return [shipped_oracle_path(), user_oracle_path()], user_oracle_path()
     cache = os.path.splitext(map_path)[0] + ".oracle.npz"
     return [cache], cache
+
+
+def load_duty_map(path: str):
+    """``(state, meta)`` of a hexapod-duty map (IT&E's prior), or one line saying why not."""
+    from jaxmdrl import qd
+    from jaxmdrl.utils import check
+
+    state, meta, _ = qd.load_archive(path)
+    archive = state.archive
+    check(meta.get("env_task", "duty") == "duty" and archive.genotypes.shape[-1] == 36,
+          f"{path!r} is not a hexapod-duty map (build one with `jaxmdrl map-elites --task "
+          "hexapod-duty`)")
+    check(bool(archive.filled.any()), f"{path!r} holds an empty map")
+    return state, meta
 
 
 def acceptance_misses(s: dict) -> list[str]:
@@ -99,23 +115,19 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import jax
 
-    from jaxmdrl import qd
     from jaxmdrl.envs.backends import resolve_backend
     from jaxmdrl.envs.hexapod import damage_from_name
     from jaxmdrl.methods import ite
     from jaxmdrl.utils import check, device_description, write_json_atomic
 
     path = args.map or shipped_map_path()
-    state, meta, _ = qd.load_archive(path)
+    state, meta = load_duty_map(path)
     archive = state.archive
-    check(meta.get("env_task", "duty") == "duty" and archive.genotypes.shape[-1] == 36,
-          f"{path!r} is not a hexapod-duty map (build one with `jaxmdrl map-elites --task "
-          "hexapod-duty`)")
-    check(bool(archive.filled.any()), f"{path!r} holds an empty map")
     damages = ite.expand_damages(args.damage)
     for d in damages:
         damage_from_name(d)  # one-line error for an unknown damage
-    check(args.seeds >= 1 and args.max_trials >= 1, "--seeds and --max-trials must be >= 1")
+    for flag, value in (("--seeds", args.seeds), ("--max-trials", args.max_trials)):
+        check(value >= 1, f"{flag} must be >= 1, got {value}")
     backend = resolve_backend(args.backend)
     episode_s = float(meta.get("episode_s", 5.0))
     physics = meta.get("physics", "default")

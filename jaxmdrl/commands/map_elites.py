@@ -20,6 +20,8 @@ import time
 
 NAME = "map-elites"
 HELP = "fill a map of hexapod gaits with MAP-Elites (IT&E / RTE repertoires)"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"out": "file", "json": "file"}
 
 TASKS = {
     "hexapod-duty": {"episode_s": 5.0, "shape": (5,) * 6, "low": -0.125, "high": 1.125,

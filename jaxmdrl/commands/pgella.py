@@ -27,6 +27,8 @@ from jaxmdrl.utils import (UsageError, check, device_description, file_figure,
 
 NAME = "pgella"
 HELP = "Lifelong PG (PG-ELLA) vs PG on a fleet of robots with angular-velocity disturbances."
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"json": "file", "fig_dir": "dir", "npz": "file", "checkpoint": "file"}
 
 MODELS = ("unicycle", "diffdrive")
 # FD learning rate per model (the seed's delta = 1e-6 gives flat curves, see
@@ -197,6 +199,9 @@ def _validate(args) -> None:
     check(args.trials_per_call is None or args.trials_per_call >= 1,
           "--trials-per-call must be at least 1")
     check(not args.resume or args.checkpoint, "--resume needs --checkpoint PATH")
+    check(not args.resume or os.path.exists(args.checkpoint),
+          f"--resume: no checkpoint at {args.checkpoint!r} (check the path, or drop --resume "
+          "to start a new run)")
 
 
 def save_figures(summary: dict, res, fig_dir: str) -> list[str]:

@@ -12,6 +12,8 @@ from jaxmdrl.utils import check, device_description, file_figure, write_json_ato
 
 NAME = "rte"
 HELP = "RTE: GP-corrected repertoire + MCTS on a damaged robot, vs no-learning and greedy"
+# the paths the command writes, checked by the CLI before it runs
+OUTPUTS = {"json": "file", "plot": "plot"}
 
 ROBOTS = ("diffdrive", "hexapod")
 

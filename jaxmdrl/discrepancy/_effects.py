@@ -190,6 +190,10 @@ class Library:
 
     def find(self, name: str, target: str) -> Candidate:
         check(name in EFFECT_NAMES, f"unknown effect name {name!r}; choose one of {list(EFFECT_NAMES)}")
+        targets = [c.target for c in self.candidates if c.name == name]
+        check(bool(targets), f"effect {name!r} applies to nothing in this model")
+        check(target in targets, f"{name}:{target}: unknown target {target!r}; this model's "
+                                 f"targets for {name}: {', '.join(targets)}")
         return self.by_key(f"{name}:{target}")
 
     def __len__(self) -> int:

@@ -283,6 +283,9 @@ def damage_from_name(name: str) -> Damage:
     makers = {"leg": remove_leg, "short": shorten_leg, "lock": lock_joint, "weak": weaken_joint}
     check(kind in makers and num.isdigit(),
           f"unknown damage {name!r}; use one of {', '.join(DAMAGE_NAMES)}")
+    top = N_LEGS if kind in ("leg", "short") else 3 * N_LEGS
+    check(int(num) < top, f"unknown damage {name!r}: {kind}-K takes K in 0..{top - 1}; use one of "
+                          f"{', '.join(DAMAGE_NAMES)}")
     return makers[kind](int(num))
 
 

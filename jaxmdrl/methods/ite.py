@@ -400,19 +400,30 @@ def _read_oracle_cache(path: str | None, archive: MapElitesArchive, episode_s: f
     import json
     import os
 
+    from jaxmdrl.utils import check, load_npz
+
     if not path or not os.path.exists(path):
         return {}
-    with np.load(path, allow_pickle=False) as f:
-        meta = json.loads(str(f["meta"]))
-        if meta.get("fingerprint") != map_fingerprint(archive) or meta.get("episode_s") != episode_s:
-            return {}
-        out: dict = {}
-        for k in f.files:
-            if k.startswith("oracle/"):
-                parts = k.split("/")
-                b, d = (meta.get("backend"), parts[1]) if len(parts) == 2 else parts[1:]
-                out.setdefault(b, {})[d] = np.asarray(f[k])
-        return out
+    check(not os.path.isdir(path), f"oracle cache {path!r} is a folder; give a .npz file name")
+    f = load_npz(path)   # one line for a file that is no .npz
+    try:
+        meta = json.loads(str(f["meta"])) if "meta" in f else {}
+    except ValueError:
+        meta = {}
+    foreign = sorted(k for k in f if k != "meta" and not k.startswith("oracle/"))
+    # never overwrite what is not an oracle cache (a map given in the wrong place, say)
+    check(isinstance(meta, dict) and "fingerprint" in meta and not foreign,
+          f"{path!r} is not an oracle cache (it holds {', '.join(sorted(f)[:5])}"
+          f"{', ...' if len(f) > 5 else ''}); give the oracle tables another file")
+    if meta.get("fingerprint") != map_fingerprint(archive) or meta.get("episode_s") != episode_s:
+        return {}   # another map's (or episode length's) tables: replaced when saved
+    out: dict = {}
+    for k, v in f.items():
+        if k.startswith("oracle/"):
+            parts = k.split("/")
+            b, d = (meta.get("backend"), parts[1]) if len(parts) == 2 else parts[1:]
+            out.setdefault(b, {})[d] = np.asarray(v)
+    return out
 
 
 def load_oracle_cache(path: str | None, archive: MapElitesArchive, backend: str,

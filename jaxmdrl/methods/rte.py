@@ -712,7 +712,11 @@ def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
     check(archive_path is not None,
           "--repertoire is required for the hexapod: make one with "
           "`jaxmdrl map-elites --task hexapod-xy --evals N --out map.npz`")
+    dmg = hexapod.damage_from_name(damage)   # before the repertoire is re-simulated
     state, meta, _ = qd.load_archive(archive_path)
+    check(meta.get("env_task") == "xy" and state.archive.genotypes.shape[-1] == 36,
+          f"{archive_path!r} is not a hexapod-xy repertoire (make one with `jaxmdrl map-elites "
+          "--task hexapod-xy --evals N --out map.npz`)")
     tess = state.archive.tessellation
     low, high = np.asarray(tess.low, np.float32), np.asarray(tess.high, np.float32)
     low, high = np.broadcast_to(low, (2,)), np.broadcast_to(high, (2,))
@@ -731,7 +735,6 @@ def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
     hull = hexapod_world()                                  # the executor's collision check
     world = make_world(hull.boxes, hull.low, hull.high, hull.robot_radius + margin,
                        hull.goal_radius, hull.cell)         # the planner's map
-    dmg = hexapod.damage_from_name(damage)
     fn = hexapod.evaluate_fn(hexapod.HexapodConfig(episode_s=episode_s), backend=backend)
 
     def execute(key, pose, genotype):
