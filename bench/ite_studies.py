@@ -180,10 +180,8 @@ def robust_prior(map_path: str, out: str, draws: int = 4, seed: int = 0,
         print(f"draw {k}: corr with the map's fitness {corr:.3f}", flush=True)
     priors = {"map": m["fitness"][filled], "mean": dist.mean(0), "min": dist.min(0)}
     for label, prior in priors.items():
-        ranks = []
-        for leg in range(hexapod.N_LEGS):
-            dm = oracle[f"leg-{leg}"][filled]
-            ranks.append(int(np.flatnonzero((dm >= 0.9 * dm.max())[np.argsort(-prior)])[0]))
+        ranks = [ite.prior_diagnostics(prior, oracle[f"leg-{leg}"][filled])
+                 ["oracle_band_first_prior_rank"] for leg in range(hexapod.N_LEGS)]
         print(f"prior {label:>4}: first band gait's rank, legs 0..5: {ranks}", flush=True)
     os.makedirs(out, exist_ok=True)
     stem = os.path.join(out, f"robust_prior_{draws}")

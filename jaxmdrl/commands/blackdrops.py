@@ -16,6 +16,7 @@ HELP = "Black-DROPS / GP-MI model-based policy search (cart-pole, pendubot)"
 # the paths the command writes, checked by the CLI before it runs
 OUTPUTS = {"checkpoint": "file", "json": "file", "plot": "plot"}
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system", default="cartpole", choices=("cartpole", "pendubot"))
     parser.add_argument("--episodes", type=int, default=None,

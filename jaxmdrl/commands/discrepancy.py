@@ -95,11 +95,7 @@ def run(args) -> int:
         check(args.trajectories >= 2 and args.steps >= 3,
               f"--synthesize needs --trajectories >= 2 (got {args.trajectories}) and --steps >= 3 "
               f"(got {args.steps}): some trajectories are held out, and a replay needs steps")
-        lib = dc.build_library(m)
-        for name, target, value in effects:
-            c = lib.find(name, target)  # one-line error for an effect that does not apply
-            check(value >= c.lower, f"--synthesize {name}:{target}={value:g}: the value must "
-                                    f"be >= {c.lower:g} {c.unit}")
+        dc.check_effects(m, effects)   # before anything is synthesised
     if args.data is not None:
         meas = dc.load_measured(args.data, m)
     else:

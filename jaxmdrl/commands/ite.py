@@ -49,14 +49,12 @@ def oracle_cache_paths(map_path: str | None, oracle_cache: str | None) -> tuple[
 def load_duty_map(path: str):
     """``(state, meta)`` of a hexapod-duty map (IT&E's prior), or one line saying why not."""
     from jaxmdrl import qd
+    from jaxmdrl.envs.hexapod import check_map_task
     from jaxmdrl.utils import check
 
     state, meta, _ = qd.load_archive(path)
-    archive = state.archive
-    check(meta.get("env_task", "duty") == "duty" and archive.genotypes.shape[-1] == 36,
-          f"{path!r} is not a hexapod-duty map (build one with `jaxmdrl map-elites --task "
-          "hexapod-duty`)")
-    check(bool(archive.filled.any()), f"{path!r} holds an empty map")
+    check_map_task(meta, state.archive.genotypes, "duty", path)
+    check(bool(state.archive.filled.any()), f"{path!r} holds an empty map")
     return state, meta
 
 

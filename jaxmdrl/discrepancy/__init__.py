@@ -31,6 +31,7 @@ from jaxmdrl.discrepancy._effects import (
     Library,
     apply_to_spec,
     build_library,
+    check_effects,
     dof_names,
     parse_effect,
 )
@@ -52,7 +53,8 @@ from jaxmdrl.discrepancy._workflow import DiscrepancyConfig, DiscrepancyResult, 
 
 __all__ = [
     "Measured", "validate", "load_measured", "split",
-    "EFFECT_NAMES", "Candidate", "Library", "build_library", "apply_to_spec", "dof_names",
+    "EFFECT_NAMES", "Candidate", "Library", "build_library", "apply_to_spec", "check_effects",
+    "dof_names",
     "parse_effect",
     "FitResult", "fit", "screen", "scale_by_gauss_newton", "grid_screen", "fit_line", "probe_grid",
     "localise",

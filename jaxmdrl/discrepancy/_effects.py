@@ -309,6 +309,16 @@ class ControlEdits:
     deadzone: np.ndarray
 
 
+def check_effects(m: mujoco.MjModel, effects: Sequence[tuple[str, str, float]]) -> None:
+    """One line for an effect (name, target, value) that does not apply to ``m`` or whose
+    value lies below the library's bound (a negative mass, delay, damping, ...)."""
+    lib = build_library(m)
+    for name, target, value in effects:
+        c = lib.find(name, target)
+        check(float(value) >= c.lower,
+              f"{name}:{target}={float(value):g}: the value must be >= {c.lower:g} {c.unit}")
+
+
 def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
                   effects: Sequence[tuple[str, str, float]],
                   native_delay: bool = False) -> ControlEdits:
@@ -316,6 +326,7 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
     unedited model, for derived inertias). Returns the control-side edits that are not
     written into the spec (deadzone always; delay unless ``native_delay``, in which case the
     actuator gets MuJoCo's own ``delay``/``nsample``)."""
+    check_effects(m, effects)
     delay = np.zeros(m.nu)
     deadzone = np.zeros(m.nu)
     for name, target, value in effects:

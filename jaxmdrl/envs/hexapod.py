@@ -274,6 +274,14 @@ DAMAGE_NAMES = ("none", "leg-0..leg-5", "short-0..short-5", "lock-0..lock-17",
                 "weak-0..weak-17")
 
 
+def check_map_task(meta: dict, genotypes, task: str, path: str, what: str = "map") -> None:
+    """One line unless a map's ``meta`` and ``genotypes`` are of ``map-elites --task
+    hexapod-TASK`` (maps without ``env_task`` in their meta predate the xy task: duty)."""
+    check(meta.get("env_task", "duty") == task and np.shape(genotypes)[-1] == GENOTYPE_DIM,
+          f"{path!r} is not a hexapod-{task} {what} (make one with `jaxmdrl map-elites --task "
+          f"hexapod-{task} --evals N --out map.npz`)")
+
+
 def damage_from_name(name: str) -> Damage:
     """Parse ``none``, ``leg-K`` (remove leg K), ``short-K`` (tibia halved), ``lock-J``,
     ``weak-J`` (servo at 25 %); joints J = 3 leg + (0 hip, 1 knee, 2 ankle)."""

@@ -35,7 +35,7 @@ import numpy as np
 
 from jaxmdrl import bo, gp
 from jaxmdrl.qd import MapElitesArchive
-from jaxmdrl.utils import check, dataclass, static_field
+from jaxmdrl.utils import check, dataclass, load_npz, static_field
 
 
 @dataclass
@@ -400,21 +400,19 @@ def _read_oracle_cache(path: str | None, archive: MapElitesArchive, episode_s: f
     import json
     import os
 
-    from jaxmdrl.utils import check, load_npz
-
     if not path or not os.path.exists(path):
         return {}
-    check(not os.path.isdir(path), f"oracle cache {path!r} is a folder; give a .npz file name")
-    f = load_npz(path)   # one line for a file that is no .npz
+    f = load_npz(path)   # one line for a folder or a file that is no .npz
+    names = sorted(f)
     try:
-        meta = json.loads(str(f["meta"])) if "meta" in f else {}
-    except ValueError:
-        meta = {}
-    foreign = sorted(k for k in f if k != "meta" and not k.startswith("oracle/"))
+        meta = json.loads(str(f["meta"]))
+    except (KeyError, ValueError):
+        meta = None
     # never overwrite what is not an oracle cache (a map given in the wrong place, say)
-    check(isinstance(meta, dict) and "fingerprint" in meta and not foreign,
-          f"{path!r} is not an oracle cache (it holds {', '.join(sorted(f)[:5])}"
-          f"{', ...' if len(f) > 5 else ''}); give the oracle tables another file")
+    check(isinstance(meta, dict) and "fingerprint" in meta
+          and all(k == "meta" or k.startswith("oracle/") for k in names),
+          f"{path!r} is not an oracle cache (it holds {', '.join(names[:5])}"
+          f"{', ...' if len(names) > 5 else ''}); give the oracle tables another file")
     if meta.get("fingerprint") != map_fingerprint(archive) or meta.get("episode_s") != episode_s:
         return {}   # another map's (or episode length's) tables: replaced when saved
     out: dict = {}

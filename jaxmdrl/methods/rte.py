@@ -714,9 +714,7 @@ def hexapod_setup(damage: str, archive_path: str | None, backend: str = "auto",
           "`jaxmdrl map-elites --task hexapod-xy --evals N --out map.npz`")
     dmg = hexapod.damage_from_name(damage)   # before the repertoire is re-simulated
     state, meta, _ = qd.load_archive(archive_path)
-    check(meta.get("env_task") == "xy" and state.archive.genotypes.shape[-1] == 36,
-          f"{archive_path!r} is not a hexapod-xy repertoire (make one with `jaxmdrl map-elites "
-          "--task hexapod-xy --evals N --out map.npz`)")
+    hexapod.check_map_task(meta, state.archive.genotypes, "xy", archive_path, "repertoire")
     tess = state.archive.tessellation
     low, high = np.asarray(tess.low, np.float32), np.asarray(tess.high, np.float32)
     low, high = np.broadcast_to(low, (2,)), np.broadcast_to(high, (2,))
