@@ -59,35 +59,14 @@ def bd_summary_replicates(cfg, records):
     return bd.summarise(cfg, records)["replicates"]
 
 
-def _brax_on_new_jax() -> None:
-    """brax 0.14.2's PPO calls ``jax.device_put_replicated`` / ``device_put_sharded``,
-    removed from jax 0.10: give it drop-in replacements (stack along a device axis and
-    shard it), for this benchmark process only."""
-    import jax.numpy as jnp
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    def put_sharded(shards, devices):
-        sharding = NamedSharding(Mesh(list(devices), ("d",)), PartitionSpec("d"))
-        return jax.tree_util.tree_map(lambda *a: jax.device_put(jnp.stack(a), sharding), *shards)
-
-    def put_replicated(x, devices):
-        return put_sharded([x] * len(devices), devices)
-
-    for name, fn in (("device_put_replicated", put_replicated), ("device_put_sharded", put_sharded)):
-        try:
-            getattr(jax, name)
-        except AttributeError:
-            setattr(jax, name, fn)
-
-
 def run_ppo(target: float, num_timesteps: int, num_envs: int, seed: int = 0):
     """brax PPO on the same MJX cart-pole; returns (interaction_s to reach ``target`` or
     None, best eval reward, wall s, curve)."""
     from brax.training.agents.ppo import train as ppo
 
+    from jaxmdrl.envs.brax_env import trainer_compat
     from jaxmdrl.envs.cartpole import CartPole
 
-    _brax_on_new_jax()
     task = CartPole()
     env = task.as_brax_env()
     curve = []
@@ -97,11 +76,12 @@ def run_ppo(target: float, num_timesteps: int, num_envs: int, seed: int = 0):
         print(f"  ppo {curve[-1][0]} steps: eval reward {curve[-1][1]:.2f}", flush=True)
 
     t0 = time.perf_counter()
-    ppo.train(environment=env, num_timesteps=num_timesteps, episode_length=task.horizon,
-              num_envs=num_envs, batch_size=num_envs, num_minibatches=4, unroll_length=10,
-              num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
-              entropy_cost=1e-3, normalize_observations=True, num_evals=12,
-              num_eval_envs=32, seed=seed, progress_fn=progress)
+    with trainer_compat():
+        ppo.train(environment=env, num_timesteps=num_timesteps, episode_length=task.horizon,
+                  num_envs=num_envs, batch_size=num_envs, num_minibatches=4, unroll_length=10,
+                  num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+                  entropy_cost=1e-3, normalize_observations=True, num_evals=12,
+                  num_eval_envs=32, seed=seed, progress_fn=progress)
     wall = time.perf_counter() - t0
     reach = [s for s, r in curve if r >= target]
     t_reach = reach[0] * task.control_dt if reach else None

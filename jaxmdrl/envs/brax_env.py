@@ -22,10 +22,22 @@ Conventions:
 - ``reset(rng)`` starts from ``qpos0`` / ``qvel0`` (default: the model's ``qpos0`` and
   zeros) plus uniform noise of half-width ``reset_noise`` on every qpos and qvel entry
   (keep it 0 for models with free or ball joints: it would denormalise their quaternions).
+
+brax's trainers under JAX >= 0.10: brax 0.14 (the newest release) still calls
+``jax.device_put_replicated`` (and, on some paths, ``jax.device_put_sharded``), which JAX
+0.10 removed, so ``ppo.train`` and ``sac.train`` stop with an ``AttributeError`` on any
+environment (google/brax#671, where the advice is to downgrade JAX). Run them inside
+:func:`trainer_compat` instead (tests/test_brax_training.py: PPO and SAC learn on an MJX
+cart-pole task; ``bench/brax_ppo.py``: PPO on the hexapod)::
+
+    from brax.training.agents.ppo import train as ppo
+    with trainer_compat():
+        make_policy, params, metrics = ppo.train(environment=env, num_timesteps=...)
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 
 import jax
@@ -37,6 +49,44 @@ from brax.envs.base import Env, State
 from jaxmdrl.utils import check, full_precision
 
 ACTION_MODES = ("ctrl", "unit")
+
+
+def _device_put_sharded(shards, devices):
+    """What ``jax.device_put_sharded(shards, devices)`` did: the i-th pytree of ``shards`` on
+    the i-th device, stacked along a new leading axis (the replacement JAX's pmap migration
+    guide gives)."""
+    devices = list(devices)
+    check(len(shards) == len(devices) >= 1,
+          f"device_put_sharded needs one shard per device, got {len(shards)} for {len(devices)}")
+    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
+    return jax.tree.map(lambda *a: jax.device_put(jnp.stack(a), sharding), *shards)
+
+
+def _device_put_replicated(x, devices):
+    """What ``jax.device_put_replicated(x, devices)`` did: ``x`` on every device, stacked
+    along a new leading axis."""
+    devices = list(devices)
+    return _device_put_sharded([x] * len(devices), devices)
+
+
+_REMOVED = {"device_put_replicated": _device_put_replicated,
+            "device_put_sharded": _device_put_sharded}
+
+
+@contextlib.contextmanager
+def trainer_compat():
+    """Inside this block brax's trainers run under JAX >= 0.10 (see the module docstring):
+    ``jax.device_put_replicated`` and ``jax.device_put_sharded`` are provided for the
+    duration and removed again on exit. Names this JAX still has are left alone."""
+    added = [name for name in _REMOVED if name not in vars(jax)]
+    for name in added:
+        setattr(jax, name, _REMOVED[name])
+    try:
+        yield
+    finally:
+        for name in added:
+            delattr(jax, name)
 
 
 def _default_obs(d) -> jax.Array:

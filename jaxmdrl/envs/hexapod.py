@@ -535,6 +535,10 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2):
     control period ``n_frames`` x 0.015 s; reward = forward torso velocity over the step
     [m/s]; done once the torso tilts beyond ``config.max_tilt``; observation [47] = qpos
     without the torso's x-y (height, quaternion, 18 joint angles) then qvel [24].
+
+    brax's trainers run on it inside ``jaxmdrl.envs.brax_env.trainer_compat()``
+    (``bench/brax_ppo.py`` trains PPO on it against brax's ant). That is GPU work: on a
+    2-core CPU, compiling PPO's programs for this env took more than 15 minutes.
     """
     from jaxmdrl.envs.brax_env import MJXEnv
 

@@ -1,0 +1,114 @@
+"""brax's own trainers on a jaxmdrl MJX environment (``jaxmdrl.envs.brax_env.MJXEnv``).
+
+The task is small enough to learn on a CPU in seconds: the cart-pole's MJCF with the reward
+``tanh(x)`` of the cart's position at every control step (20 steps of 5 physics steps), so
+pushing right at full force is optimal and standing still earns 0. Its optimum, computed by
+stepping the env directly with the action +1, is the reference the learnt policies are
+measured against. brax 0.14 needs ``trainer_compat`` under JAX >= 0.10 (google/brax#671).
+
+Measured on the 2-core CPU (2026-12-23, cold, each trainer ~50 s, mostly compilation):
+deterministic evaluations of 16 episodes, optimum 14.29: PPO, 20,000 steps, seed 0: 0.0 ->
+3.6 -> 12.2; SAC, 6,000 steps, seed 0: 0.0 -> 12.0 -> 13.2. With brax's default stochastic
+evaluation, PPO seeds 0 / 1 / 2 end at 11.7 / 9.0 / 10.6 and SAC (6,000 steps) at 12.2 /
+11.9 / 10.9.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmdrl.envs._episodic import mj_model
+from jaxmdrl.envs.brax_env import MJXEnv, trainer_compat
+
+EPISODE = 20
+
+
+@pytest.fixture(scope="module")
+def env():
+    return MJXEnv(mj_model("cartpole"), reward_fn=lambda d0, d1, a: jnp.tanh(d1.qpos[0]),
+                  n_frames=5, action_mode="unit")
+
+
+def episode_return(env, policy):
+    """Return of one deterministic episode, stepping the env directly (no brax wrapper)."""
+
+    @jax.jit
+    def run(key):
+        s = env.reset(key)
+
+        def step(s, _):
+            s = env.step(s, policy(s.obs))
+            return s, s.reward
+
+        return jax.lax.scan(step, s, None, length=EPISODE)[1].sum()
+
+    return float(run(jax.random.key(0)))
+
+
+@pytest.fixture(scope="module")
+def optimum(env):
+    best = episode_return(env, lambda obs: jnp.ones(1))
+    assert episode_return(env, lambda obs: jnp.zeros(1)) == 0.0
+    assert episode_return(env, lambda obs: -jnp.ones(1)) == pytest.approx(-best, rel=1e-5)
+    assert episode_return(env, lambda obs: 0.5 * jnp.ones(1)) < best
+    return best
+
+
+def check_learnt(env, optimum, evals, policy):
+    """The trainer's evaluations (deterministic policy) rose from the untrained policy's
+    return to at least half of the optimum, and the last one is what the learnt policy
+    earns when this env is stepped directly: brax's evaluator (its episode and auto-reset
+    wrappers) stepped the env exactly as it steps itself."""
+    print("evaluation returns", evals, "optimum", optimum)
+    assert len(evals) == 3
+    assert evals[-1] >= 0.5 * optimum, (evals, optimum)
+    assert evals[-1] - evals[0] >= 0.3 * optimum, (evals, optimum)
+    direct = episode_return(env, lambda obs: policy(obs, jax.random.key(1))[0])
+    assert direct == pytest.approx(evals[-1], rel=1e-4, abs=1e-4)
+
+
+def test_trainer_compat_replicates_and_restores():
+    x = {"a": jnp.arange(3.0), "b": jnp.ones((2, 2))}
+    names = ("device_put_replicated", "device_put_sharded")
+    had = {name: name in vars(jax) for name in names}
+    devices = jax.local_devices()
+    n = len(devices)
+    with trainer_compat():
+        y = jax.device_put_replicated(x, devices)
+        np.testing.assert_array_equal(np.asarray(y["a"]), np.tile(np.arange(3.0), (n, 1)))
+        np.testing.assert_array_equal(np.asarray(y["b"]), np.ones((n, 2, 2)))
+        shards = [{"a": jnp.full(3, float(i)), "b": jnp.eye(2) * i} for i in range(n)]
+        z = jax.device_put_sharded(shards, devices)
+        np.testing.assert_array_equal(np.asarray(z["a"]),
+                                      np.repeat(np.arange(n, dtype=float)[:, None], 3, 1))
+        assert {d for a in jax.tree.leaves(z) for d in a.devices()} == set(devices)
+    assert {name: name in vars(jax) for name in names} == had
+
+
+def test_ppo_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
+    from brax.training.agents.ppo import train as ppo
+
+    evals = []
+    with trainer_compat():
+        make_policy, params, _ = ppo.train(
+            environment=env, num_timesteps=20_000, episode_length=EPISODE, num_envs=16,
+            batch_size=16, num_minibatches=4, unroll_length=10, num_updates_per_batch=2,
+            num_evals=3, num_eval_envs=16, deterministic_eval=True, seed=0,
+            progress_fn=lambda step, m: evals.append(float(m["eval/episode_reward"])))
+    check_learnt(env, optimum, evals, make_policy(params, deterministic=True))
+
+
+def test_sac_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
+    from brax.training.agents.sac import train as sac
+
+    evals = []
+    with trainer_compat():
+        make_policy, params, _ = sac.train(
+            environment=env, num_timesteps=6_000, episode_length=EPISODE, num_envs=8,
+            batch_size=64, min_replay_size=160, max_replay_size=10_000,
+            grad_updates_per_step=4, num_evals=3, num_eval_envs=16, deterministic_eval=True,
+            seed=0, progress_fn=lambda step, m: evals.append(float(m["eval/episode_reward"])))
+    check_learnt(env, optimum, evals, make_policy(params, deterministic=True))
