@@ -20,7 +20,30 @@ Throughput is brax's own ``training/sps`` of each training epoch after the first
 take at that rate. The environments step different control periods (hexapod 0.03 s, ant
 0.05 s), so a second row gives simulated seconds per second.
 
-    python bench/brax_ppo.py [--quick] [--robot hexapod|cartpole] [--steps N] [--json out.json]
+    python bench/brax_ppo.py [--quick] [--robot hexapod|cartpole] [--steps N]
+                             [--max-torque NM] [--no-peer] [--json out.json]
+
+The learnt deterministic policy is also played closed-loop for one episode in MJX and in
+MuJoCo C (float64), with the largest servo force of each physics step.
+
+Measured (2026-12-23; JSON and logs in bench/results/h200-2026-12-23/ and
+bench/results/h100-2026-12-23/):
+
+- H200: hexapod 367k env steps/s (compile 45 s), brax ant 557k (0.66x); simulated time
+  11.0k against 27.8k s/s (0.40x: the hexapod steps 0.03 s per action, ant 0.05 s).
+- H100: 351k against 519k env steps/s (0.68x), compile 52 s.
+- What PPO learnt on the hexapod (no torque limit): deterministic evaluation returns 0.01,
+  0.25, 1.34, 1.62, 442, 1,010 (H100 run; 0.01 ... 2.06, 612 on the H200), i.e. a gait found
+  late that covers 31.4 m in 15 s in MJX and 34.9 m when the same policy drives MuJoCo C,
+  bouncing (torso height 0.11-0.26 m, standing 0.14 m). The two simulators agree, so it is
+  the model's servos (no forcerange), not MJX's contacts, that PPO exploits;
+  ``--max-torque 2.5`` bounds them (``hexapod.brax_env(max_torque=...)``).
+- Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
+  their 270 s limit before printing anything, where the same training had taken 169-179 s;
+  the cause was not found.
+XX
+  inverted pendulum 16.7k (compile 30 s); the policy's MJX and MuJoCo C episodes agree to
+  1e-7 m.
 """
 
 from __future__ import annotations
@@ -36,7 +59,8 @@ import jax.numpy as jnp
 from jaxmdrl.envs.brax_env import MJXEnv, trainer_compat
 
 SETTINGS = {
-    # brax's published Ant recipe (its training colab), shortened; the same for both rows
+    # Ant-style PPO settings (normalised observations, reward scaling 10, discount 0.97),
+    # 5M steps; the same for both rows
     "hexapod": dict(num_timesteps=5_000_000, episode_length=500, num_envs=2048, batch_size=1024,
                     num_minibatches=16, unroll_length=5, num_updates_per_batch=4,
                     discounting=0.97, learning_rate=3e-4, entropy_cost=1e-2,
@@ -48,13 +72,14 @@ SETTINGS = {
 }
 
 
-def make_envs(robot: str):
+def make_envs(robot: str, max_torque: float | None = None):
     import brax.envs
 
     if robot == "hexapod":
         from jaxmdrl.envs import hexapod
 
-        return hexapod.brax_env(), brax.envs.get_environment("ant", backend="mjx"), "brax-ant"
+        return (hexapod.brax_env(max_torque=max_torque),
+                brax.envs.get_environment("ant", backend="mjx"), "brax-ant")
     from jaxmdrl.envs._episodic import mj_model
 
     ours = MJXEnv(mj_model("cartpole"), reward_fn=lambda d0, d1, a: jnp.tanh(d1.qpos[0]),
@@ -63,7 +88,66 @@ def make_envs(robot: str):
         "brax-inverted_pendulum"
 
 
-def train(env, settings: dict, seed: int = 0) -> dict:
+def play_policy(env, policy, steps: int) -> dict:
+    """The learnt deterministic policy played closed-loop for ``steps`` control steps from
+    the env's reset state, in MJX (the env itself) and in MuJoCo C (float64, the same
+    MjModel, ``n_frames`` mj_step per action, observations built from the C state with the
+    env's own ``obs_fn``): is what PPO learnt a gait of the robot, or of MJX's contacts?"""
+    import mujoco
+    import numpy as np
+    from mujoco import mjx
+
+    act = jax.jit(lambda obs: policy(obs, jax.random.key(0))[0])
+
+    @jax.jit
+    def mjx_run(key):
+        s = env.reset(key)
+
+        def step(s, _):
+            s = env.step(s, act(s.obs))
+            return s, (s.pipeline_state.qpos, s.done)
+
+        return jax.lax.scan(step, s, None, length=steps)[1]
+
+    qpos, done = (np.asarray(a) for a in mjx_run(jax.random.key(0)))
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    s0 = env.reset(jax.random.key(0))
+    d.qpos[:] = np.asarray(s0.pipeline_state.qpos, np.float64)
+    d.qvel[:] = np.asarray(s0.pipeline_state.qvel, np.float64)
+    mujoco.mj_forward(m, d)
+    obs_of = jax.jit(lambda q, v: env._obs_fn(mjx.make_data(env.sys).replace(qpos=q, qvel=v)))
+    filt = None if env.ctrl_fn is None else jax.jit(env.ctrl_fn)
+    c_qpos, force = [], []
+    for _ in range(steps):
+        a = np.asarray(act(obs_of(jnp.asarray(d.qpos, jnp.float32),
+                                  jnp.asarray(d.qvel, jnp.float32))), np.float64)
+        target = np.asarray(env.ctrl_from_action(a), np.float64)
+        for _ in range(env._n_frames):
+            d.ctrl[:] = target if filt is None else np.asarray(
+                filt(d.qpos.astype(np.float32), d.qvel.astype(np.float32),
+                     target.astype(np.float32)), np.float64)
+            mujoco.mj_step(m, d)
+            force.append(np.abs(d.actuator_force).max())
+        c_qpos.append(d.qpos.copy())
+    c_qpos = np.array(c_qpos)
+    first_done = int(np.argmax(done > 0)) if (done > 0).any() else steps
+
+    def summary(q):
+        out = {"distance_x_m": float(q[-1, 0] - float(s0.pipeline_state.qpos[0])),
+               "finite": bool(np.isfinite(q).all())}
+        if m.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE:   # a floating base: its height
+            out.update(torso_z_min_m=float(q[:, 2].min()), torso_z_max_m=float(q[:, 2].max()))
+        return out
+
+    c = summary(c_qpos)
+    # the largest servo force of each physics step (actuator_force: kp err - kv qdot)
+    c["actuator_force_max"] = float(np.max(force))
+    c["actuator_force_p95_of_step_max"] = float(np.percentile(force, 95))
+    return {"steps": steps, "mjx": summary(qpos), "mjx_done_at": first_done, "mujoco_c": c}
+
+
+def train(env, settings: dict, seed: int = 0, play: bool = False) -> dict:
     from brax.training.agents.ppo import train as ppo
 
     marks = []   # (wall time, steps, metrics) at each progress call
@@ -73,8 +157,8 @@ def train(env, settings: dict, seed: int = 0) -> dict:
 
     t0 = time.perf_counter()
     with trainer_compat():
-        ppo.train(environment=env, seed=seed, deterministic_eval=True, progress_fn=progress,
-                  **settings)
+        make_policy, params, _ = ppo.train(environment=env, seed=seed, deterministic_eval=True,
+                                           progress_fn=progress, **settings)
     wall = time.perf_counter() - t0
     sps = [m["training/sps"] for _, _, m in marks[2:] if "training/sps" in m]
     steady = statistics.median(sps) if sps else None
@@ -83,8 +167,12 @@ def train(env, settings: dict, seed: int = 0) -> dict:
     compile_s = None
     if steady and first_epoch_s is not None:
         compile_s = max(first_epoch_s - (marks[1][1] - marks[0][1]) / steady, 0.0)
-    return {"sps": steady, "compile_s": compile_s, "wall_s": wall, "evals": evals,
-            "steps": [s for _, s, _ in marks]}
+    out = {"sps": steady, "compile_s": compile_s, "wall_s": wall, "evals": evals,
+           "steps": [s for _, s, _ in marks]}
+    if play:
+        out["played"] = play_policy(env, make_policy(params, deterministic=True),
+                                    settings["episode_length"])
+    return out
 
 
 def main():
@@ -93,6 +181,9 @@ def main():
                    help="default: hexapod on a GPU, cartpole on a CPU or with --quick")
     p.add_argument("--steps", type=int, default=None, help="PPO environment steps per row")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-torque", type=float, default=None,
+                   help="hexapod: keep each servo's stiffness torque within this [N m]")
+    p.add_argument("--no-peer", action="store_true", help="train only on the jaxmdrl env")
     args = p.parse_args()
     on_cpu = jax.devices()[0].platform == "cpu"
     robot = args.robot or ("cartpole" if args.quick or on_cpu else "hexapod")
@@ -100,16 +191,23 @@ def main():
     if args.steps:
         settings["num_timesteps"] = args.steps
     rec = Recorder("brax_ppo", quick=args.quick, peers=("brax",))
-    ours_env, peer_env, peer_name = make_envs(robot)
-    ours = train(ours_env, settings, args.seed)
+    ours_env, peer_env, peer_name = make_envs(robot, args.max_torque)
+    ours = train(ours_env, settings, args.seed, play=True)
     print(f"  {robot}: eval returns {[round(e, 3) for e in ours['evals']]}, "
           f"{ours['wall_s']:.0f} s", flush=True)
-    peer = train(peer_env, settings, args.seed)
-    print(f"  {peer_name}: eval returns {[round(e, 3) for e in peer['evals']]}, "
-          f"{peer['wall_s']:.0f} s", flush=True)
-    extra = {"settings": settings, "ours_evals": ours["evals"], "peer_evals": peer["evals"],
+    print(f"  {robot}: the learnt policy played in MJX and in MuJoCo C: {ours['played']}",
+          flush=True)
+    peer = ({"sps": None, "evals": None, "wall_s": None, "compile_s": None} if args.no_peer
+            else train(peer_env, settings, args.seed))
+    if not args.no_peer:
+        print(f"  {peer_name}: eval returns {[round(e, 3) for e in peer['evals']]}, "
+              f"{peer['wall_s']:.0f} s", flush=True)
+    else:
+        peer_name = None
+    extra = {"settings": settings, "max_torque": args.max_torque, "ours_evals": ours["evals"], "peer_evals": peer["evals"],
              "ours_wall_s": ours["wall_s"], "peer_wall_s": peer["wall_s"],
-             "peer_compile_s": peer["compile_s"], "eval_steps": ours["steps"]}
+             "peer_compile_s": peer["compile_s"], "eval_steps": ours["steps"],
+             "ours_policy_played": ours["played"]}
     if robot == "hexapod":
         # reward = forward speed each step: the mean speed of an evaluation episode [m/s]
         extra["ours_forward_speed_m_s"] = [e / settings["episode_length"] for e in ours["evals"]]
@@ -118,7 +216,8 @@ def main():
     # the two envs step different control periods: simulated seconds per second compares
     # the physics throughput the trainer gets
     rec.row(f"ppo-{robot}", "simulated_s_per_s", "higher", ours["sps"] * ours_env.dt,
-            compile_s=ours["compile_s"], peer=peer_name, peer_value=peer["sps"] * float(peer_env.dt),
+            compile_s=ours["compile_s"], peer=peer_name,
+            peer_value=None if peer["sps"] is None else peer["sps"] * float(peer_env.dt),
             ours_control_period_s=ours_env.dt, peer_control_period_s=float(peer_env.dt))
     rec.finish(args.json)
 

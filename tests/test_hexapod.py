@@ -369,6 +369,49 @@ def test_brax_env_steps_like_direct_mjx():
         np.testing.assert_allclose(np.asarray(qpos[k]), d.qpos, atol=1e-4)
 
 
+def test_brax_env_max_torque_bounds_the_servo_stiffness_torque():
+    """With ``max_torque`` every servo's stiffness term kp (ctrl - angle) stays within the
+    limit at every physics step (MJX's actuator_force is kp (ctrl - q) - kv qdot at the
+    state the step starts from), where the same full-swing actions without it ask for
+    several times the limit."""
+    env = H.brax_env(n_frames=1, max_torque=2.5)
+    free = H.brax_env(n_frames=1)
+    mj = env.mj_model
+    adr = mj.jnt_qposadr[mj.actuator_trnid[:, 0]]
+    vadr = mj.jnt_dofadr[mj.actuator_trnid[:, 0]]
+    kp, kv = mj.actuator_gainprm[:, 0], -mj.actuator_biasprm[:, 2]
+    # full swings that alternate every 3 steps: targets far from the joints
+    sign = np.sign(np.random.default_rng(1).uniform(-1, 1, 18))
+    actions = jnp.asarray(np.repeat([sign, -sign] * 4, 3, axis=0), jnp.float32)   # [24, 18]
+
+    @jax.jit
+    def run(actions):
+        def go(e):
+            def step(s, a):
+                d0 = s.pipeline_state
+                s = e.step(s, a)
+                d = s.pipeline_state
+                return s, (d.actuator_force, d0.qpos, d0.qvel, d.ctrl)
+
+            return jax.lax.scan(step, e.reset(jax.random.key(0)), actions)[1]
+
+        return go(env), go(free)
+
+    (f, q, v, c), (f0, q0, v0, c0) = jax.tree.map(np.asarray, run(actions))
+    stiffness = f + kv * v[:, vadr]                                    # kp (ctrl - q)
+    np.testing.assert_allclose(stiffness, kp * (c - q[:, adr]), atol=1e-3)
+    assert np.abs(stiffness).max() <= 2.5 + 1e-3
+    assert np.abs(stiffness).max() >= 2.0          # the limit is reached, not avoided
+    np.testing.assert_allclose(f0 + kv * v0[:, vadr], kp * (c0 - q0[:, adr]), atol=1e-3)
+    assert np.abs(f0 + kv * v0[:, vadr]).max() > 3 * 2.5
+    # the filter only moves a target towards its joint: the ctrl used lies between the
+    # joint's angle and the commanded target
+    target = np.asarray(jax.vmap(env.ctrl_from_action)(actions))
+    lo, hi = np.minimum(q[:, adr], target), np.maximum(q[:, adr], target)
+    assert ((c >= lo - 1e-5) & (c <= hi + 1e-5)).all()
+    np.testing.assert_array_equal(c0, target)
+
+
 def test_native_backend_inside_jit_and_vmap():
     """The host-callback path gives exactly the direct native results, also vmapped over
     damages (as IT&E vmaps damages x seeds)."""

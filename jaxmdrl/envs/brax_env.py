@@ -17,6 +17,9 @@ Conventions:
 - An action [A = nu] sets ``ctrl`` for ``n_frames`` physics steps. ``action_mode="ctrl"``
   passes it through (MuJoCo clamps to ``ctrlrange`` where the actuator is ctrllimited);
   ``"unit"`` maps [-1, 1] affinely onto each actuator's ``ctrlrange``.
+- ``ctrl_fn(qpos, qvel, ctrl) -> ctrl`` (optional) filters that ctrl at every physics step
+  from the state of that step, e.g. a torque limit emulated by keeping a position servo's
+  target near its joint (``jaxmdrl.envs.hexapod.brax_env(max_torque=...)``).
 - ``reward = reward_fn(data_before, data_after, action)`` and ``done = done_fn(data_after)``
   (default never done), both float32 scalars; ``metrics`` holds ``reward`` too.
 - ``reset(rng)`` starts from ``qpos0`` / ``qvel0`` (default: the model's ``qpos0`` and
@@ -101,6 +104,7 @@ class MJXEnv(Env):
       reward_fn: ``(data_before, data_after, action [A]) -> scalar``.
       obs_fn: ``data -> [O]``; default ``concat(qpos, qvel)``.
       done_fn: ``data -> bool scalar``; default never done.
+      ctrl_fn: ``(qpos, qvel, ctrl) -> ctrl`` applied at every physics step; default none.
       n_frames: physics steps per env step (control period = n_frames * timestep [s]).
       action_mode: "ctrl" (action = ctrl) or "unit" ([-1, 1] onto ctrlrange).
       qpos0, qvel0: initial state [nq], [nv].
@@ -109,7 +113,7 @@ class MJXEnv(Env):
 
     def __init__(self, model: mujoco.MjModel | str, reward_fn: Callable, *,
                  obs_fn: Callable | None = None, done_fn: Callable | None = None,
-                 n_frames: int = 1, action_mode: str = "ctrl", qpos0=None, qvel0=None,
+                 ctrl_fn: Callable | None = None, n_frames: int = 1, action_mode: str = "ctrl", qpos0=None, qvel0=None,
                  reset_noise: float = 0.0):
         from mujoco import mjx
 
@@ -123,6 +127,7 @@ class MJXEnv(Env):
         self._reward_fn = reward_fn
         self._obs_fn = obs_fn or _default_obs
         self._done_fn = done_fn
+        self.ctrl_fn = ctrl_fn
         self._n_frames = int(n_frames)
         self._action_mode = action_mode
         self._qpos0 = np.array(model.qpos0 if qpos0 is None else qpos0, np.float32)
@@ -156,7 +161,8 @@ class MJXEnv(Env):
         ctrl = self.ctrl_from_action(action).astype(d0.ctrl.dtype)
 
         def frame(d, _):
-            return self._mjx.step(self.sys, d.replace(ctrl=ctrl)), None
+            c = ctrl if self.ctrl_fn is None else self.ctrl_fn(d.qpos, d.qvel, ctrl)
+            return self._mjx.step(self.sys, d.replace(ctrl=c)), None
 
         d1, _ = jax.lax.scan(frame, d0, None, length=self._n_frames)
         reward = jnp.asarray(self._reward_fn(d0, d1, action), jnp.float32)

@@ -528,13 +528,23 @@ def tripod_genotype() -> np.ndarray:
     return g.reshape(-1)
 
 
-def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2):
+def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
+             max_torque: float | None = None):
     """The intact hexapod as a brax ``Env`` (``jaxmdrl.envs.brax_env.MJXEnv``).
 
     Action [18] in [-1, 1] onto the servo target ranges (hip +-pi/8, knee/ankle +-pi/4 rad);
     control period ``n_frames`` x 0.015 s; reward = forward torso velocity over the step
     [m/s]; done once the torso tilts beyond ``config.max_tilt``; observation [47] = qpos
     without the torso's x-y (height, quaternion, 18 joint angles) then qvel [24].
+
+    ``max_torque`` [N m]: the servos' stiffness term ``kp (target - angle)`` is kept within
+    +-max_torque by moving each target to within ``max_torque / kp`` of its joint's angle at
+    every physics step (the MX-28's stall torque is about 2.5 N m). The model has no
+    ``forcerange`` (MJX and MuJoCo C treat a clamped servo's damping differently; see
+    hexapod.xml), and IT&E's smooth periodic targets stay near the joints, but a learnt
+    policy does not: PPO on this env without a limit (``bench/brax_ppo.py``, one H100,
+    2026-12-23, 5.3M steps) learnt a bounding gait of 2.1 m/s in MJX and 2.3 m/s when the
+    same policy drives MuJoCo C, against 0.1-0.3 m/s for IT&E's gaits.
 
     brax's trainers run on it inside ``jaxmdrl.envs.brax_env.trainer_compat()``
     (``bench/brax_ppo.py`` trains PPO on it against brax's ant). That is GPU work: on a
@@ -558,5 +568,16 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2):
     def obs_fn(d):
         return jnp.concatenate([d.qpos[2:], d.qvel])
 
-    return MJXEnv(m, reward_fn, obs_fn=obs_fn, done_fn=done_fn, n_frames=n_frames,
-                  action_mode="unit", qpos0=qpos0)
+    ctrl_fn = None
+    if max_torque is not None:
+        check(max_torque > 0, f"max_torque must be > 0 N m, got {max_torque}")
+        # the joint each servo drives (its qpos address) and its kp
+        adr = np.asarray(m.jnt_qposadr[m.actuator_trnid[:, 0]])
+        reach = np.asarray(max_torque / m.actuator_gainprm[:, 0], np.float32)
+
+        def ctrl_fn(qpos, qvel, ctrl):
+            q = qpos[adr]
+            return jnp.clip(ctrl, q - reach, q + reach)
+
+    return MJXEnv(m, reward_fn, obs_fn=obs_fn, done_fn=done_fn, ctrl_fn=ctrl_fn,
+                  n_frames=n_frames, action_mode="unit", qpos0=qpos0)
