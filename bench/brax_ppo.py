@@ -39,8 +39,10 @@ bench/results/h100-2026-12-23/):
   the model's servos (no forcerange), not MJX's contacts, that PPO exploits;
   ``--max-torque 2.5`` bounds them (``hexapod.brax_env(max_torque=...)``).
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
-  their 270 s limit before printing anything, where the same training had taken 169-179 s;
-  the cause was not found.
+  the 270 s limit given to them before printing anything: training takes 169-179 s, and
+  the start-up and the compilation of the MJX replay (about 80 s in the H100 run) came on
+  top of it, with the results printed only after the replay. The limit was too short; the
+  training's figures are now printed before the replay.
 XX
   inverted pendulum 16.7k (compile 30 s); the policy's MJX and MuJoCo C episodes agree to
   1e-7 m.
@@ -169,6 +171,8 @@ def train(env, settings: dict, seed: int = 0, play: bool = False) -> dict:
         compile_s = max(first_epoch_s - (marks[1][1] - marks[0][1]) / steady, 0.0)
     out = {"sps": steady, "compile_s": compile_s, "wall_s": wall, "evals": evals,
            "steps": [s for _, s, _ in marks]}
+    print(f"  trained: eval returns {[round(e, 3) for e in evals]}, {wall:.0f} s, "
+          f"{steady} env steps/s", flush=True)
     if play:
         out["played"] = play_policy(env, make_policy(params, deterministic=True),
                                     settings["episode_length"])
