@@ -40,7 +40,8 @@ bench/results/h100-2026-12-23/):
   ``--max-torque 2.5`` bounds them (``hexapod.brax_env(max_torque=...)``).
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
   the 270 s limit given to them before printing anything: training takes 169-179 s, and
-  the start-up and the compilation of the MJX replay (about 80 s in the H100 run) came on
+  the start-up and the MJX replay (about 100 s together in the H100 run, whose stage took
+  421 s with 179 s of training and 139 s of the ant) came on
   top of it, with the results printed only after the replay. The limit was too short; the
   training's figures are now printed before the replay.
 XX
