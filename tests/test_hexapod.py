@@ -359,6 +359,11 @@ def test_brax_env_steps_like_direct_mjx():
     x = np.concatenate([[float(qpos0[0])], np.asarray(qpos[:, 0], np.float64)])
     np.testing.assert_allclose(np.asarray(reward), np.diff(x) / 0.03, rtol=1e-4, atol=1e-4)
     assert not np.asarray(done).any()
+    # a diverged state ends the episode (brax's auto-reset then restarts it)
+    s0 = env.reset(jax.random.key(0))
+    bad = s0.replace(pipeline_state=s0.pipeline_state.replace(
+        qvel=s0.pipeline_state.qvel.at[7].set(jnp.nan)))
+    assert float(jax.jit(env.step)(bad, actions[0]).done) == 1.0
     # MuJoCo C from the same start, same controls
     d = mujoco.MjData(mj)
     d.qpos[:] = np.asarray(qpos0, np.float64)

@@ -534,7 +534,8 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
 
     Action [18] in [-1, 1] onto the servo target ranges (hip +-pi/8, knee/ankle +-pi/4 rad);
     control period ``n_frames`` x 0.015 s; reward = forward torso velocity over the step
-    [m/s]; done once the torso tilts beyond ``config.max_tilt``; observation [47] = qpos
+    [m/s]; done once the torso tilts beyond ``config.max_tilt`` or the state is not finite
+    (a diverged simulation, as the evaluations' validity rule); observation [47] = qpos
     without the torso's x-y (height, quaternion, 18 joint angles) then qvel [24].
 
     ``max_torque`` [N m]: the servos' stiffness term ``kp (target - angle)`` is kept within
@@ -563,7 +564,8 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
 
     def done_fn(d):
         x, y = d.qpos[4], d.qpos[5]
-        return (1.0 - 2.0 * (x * x + y * y)) <= cos_max
+        diverged = ~(jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all())
+        return ((1.0 - 2.0 * (x * x + y * y)) <= cos_max) | diverged
 
     def obs_fn(d):
         return jnp.concatenate([d.qpos[2:], d.qvel])
