@@ -36,8 +36,10 @@ bench/results/h100-2026-12-23/):
   0.25, 1.34, 1.62, 442, 1,010 (H100 run; 0.01 ... 2.06, 612 on the H200), i.e. a gait found
   late that covers 31.4 m in 15 s in MJX and 34.9 m when the same policy drives MuJoCo C,
   bouncing (torso height 0.11-0.26 m, standing 0.14 m). The two simulators agree, so it is
-  the model's servos (no forcerange), not MJX's contacts, that PPO exploits;
-  ``--max-torque 2.5`` bounds them (``hexapod.brax_env(max_torque=...)``).
+  a gait of the model, not of MJX's contacts. The model's servos have no forcerange (even
+  IT&E's best gaits peak at a median 6.5 N m); ``--max-torque 2.5`` bounds them
+  (``hexapod.brax_env(max_torque=...)``). The policy's servo forces were not recorded (this
+  run predates the force columns).
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
   the 270 s limit given to them before printing anything: training takes 169-179 s, and
   the start-up and the MJX replay (about 100 s together in the H100 run, whose stage took
