@@ -1,4 +1,5 @@
-"""Four hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks).
+"""Four hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks), and
+what the map's gaits ask of the servos.
 
 ``servo``: does servo strength decide it?
 
@@ -39,9 +40,18 @@ same oracle tables), writing its JSON to OUT.
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
+    python bench/ite_studies.py forces [MAP.npz]
     python bench/ite_studies.py robust --out DIR [--draws 4] [--backend mjx] [MAP.npz]
     python bench/ite_studies.py robust --build --out DIR [--draws 4] [--evals 262144]
                                        [--batch 4096] [--seed 0]
+
+``forces``: how much torque do the map's gaits take from the servos, which have no
+``forcerange``? For the map's 50 best gaits and 150 random ones it replays each on the intact
+robot in MuJoCo C and prints the largest servo force of the episode (``actuator_force``,
+kp (ctrl - q) - kv qdot) and the share of steps in which some servo exceeds 2.5 N m (about the
+MX-28's stall torque). Measured on the shipped map (2-core CPU, 2026-12-23, about 1 minute):
+the 50 best peak at a median 6.5 N m (max 7.9) and exceed 2.5 N m in a median 10 % of the
+steps; 150 random gaits 6.6 N m and 8 %.
 
 ``robust --build`` (MJX, a GPU) builds the maps instead of re-ranking one: for a seed, a map
 with the command's own recipe (iso+line-DD, ``--physics fast``) and one whose every gait is
@@ -295,6 +305,37 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
               flush=True)
 
 
+def servo_forces(map_path: str, top: int = 50, random: int = 150, stall: float = 2.5) -> None:
+    import jax.numpy as jnp
+    import mujoco
+
+    m = np.load(map_path)
+    fit = np.where(np.isfinite(m["fitness"]), m["fitness"], -np.inf)
+    order = np.argsort(-fit)[: int(np.isfinite(fit).sum())]
+    groups = {f"{top} best": order[:top],
+              f"{random} random": np.random.default_rng(0).choice(order, min(random, order.size),
+                                                                replace=False)}
+    spec = hexapod.rollout_spec()          # the model and start state of every evaluation
+    model, (qpos0, qvel0) = spec.model, spec.initial_state()
+    data = mujoco.MjData(model)
+    for name, cells in groups.items():
+        ctrl = np.asarray(hexapod.controls(jnp.asarray(m["genotypes"][cells]), spec.nstep))
+        peak, share = [], []
+        for c in ctrl:
+            mujoco.mj_resetData(model, data)
+            data.qpos[:], data.qvel[:] = qpos0, qvel0
+            step_max = np.empty(spec.nstep)
+            for t in range(spec.nstep):
+                data.ctrl[:] = c[t]
+                mujoco.mj_step(model, data)
+                step_max[t] = np.abs(data.actuator_force).max()
+            peak.append(step_max.max())
+            share.append(np.mean(step_max > stall))
+        print(f"{name}: largest servo force median {np.median(peak):.2f} N m, max "
+              f"{np.max(peak):.2f}; steps with a servo above {stall} N m: median "
+              f"{100 * np.median(share):.0f} %", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="study", required=True)
@@ -309,6 +350,8 @@ def main(argv=None) -> int:
         os.path.dirname(hexapod.__file__), "..", "data", "hexapod_map.npz"))
     lg = sub.add_parser("legs", help="do neighbouring legs ever touch?")
     lg.add_argument("map", nargs="?", default=orc.get_default("map"))
+    fo = sub.add_parser("forces", help="how much torque do the map's gaits take?")
+    fo.add_argument("map", nargs="?", default=orc.get_default("map"))
     rb = sub.add_parser("robust", help="a prior of gaits robust to small physical changes")
     rb.add_argument("map", nargs="?", default=orc.get_default("map"))
     rb.add_argument("--out", required=True, help="folder for the map and the ite JSON")
@@ -322,7 +365,7 @@ def main(argv=None) -> int:
     rb.add_argument("--seed", type=int, default=0)
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
-    if a.study in ("oracle", "legs", "robust"):
+    if a.study in ("oracle", "legs", "robust", "forces"):
         if not os.path.exists(a.map):
             ap.error(f"no map at {a.map}")
         if a.study == "robust":
@@ -331,7 +374,7 @@ def main(argv=None) -> int:
             if a.build:
                 return robust_maps(a.out, a.draws, a.evals, a.batch, a.seed)
             return robust_prior(a.map, a.out, a.draws, backend=a.backend)
-        (oracle_robustness if a.study == "oracle" else leg_gaps)(a.map)
+        {"oracle": oracle_robustness, "legs": leg_gaps, "forces": servo_forces}[a.study](a.map)
         return 0
     try:
         pairs = [tuple(float(v) for v in p.split(":")) for p in a.pairs]
