@@ -43,12 +43,12 @@ bench/results/h100-2026-12-23/):
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
   the 270 s limit given to them before printing anything: training takes 169-179 s, and
   the start-up and the MJX replay (about 100 s together in the H100 run, whose stage took
-  421 s with 179 s of training and 139 s of the ant) came on
-  top of it, with the results printed only after the replay. The limit was too short; the
-  training's figures are now printed before the replay.
-XX
-  inverted pendulum 16.7k (compile 30 s); the policy's MJX and MuJoCo C episodes agree to
-  1e-7 m.
+  421 s with 179 s of training and 139 s of the ant) came on top of it, with the results
+  printed only after the replay. The limit was too short; the training's figures are now
+  printed before the replay.
+- 2-core CPU, ``--quick`` (cart-pole, 20,000 steps), two runs: 10.4k and 13.1k env steps/s
+  against brax's inverted pendulum's 16.7k and 13.0k (compile 22-30 s); the learnt policy's
+  MJX and MuJoCo C episodes end within 1e-7 m of each other.
 """
 
 from __future__ import annotations
@@ -100,7 +100,6 @@ def play_policy(env, policy, steps: int) -> dict:
     env's own ``obs_fn``): is what PPO learnt a gait of the robot, or of MJX's contacts?"""
     import mujoco
     import numpy as np
-    from mujoco import mjx
 
     act = jax.jit(lambda obs: policy(obs, jax.random.key(0))[0])
 
@@ -121,14 +120,14 @@ def play_policy(env, policy, steps: int) -> dict:
     d.qpos[:] = np.asarray(s0.pipeline_state.qpos, np.float64)
     d.qvel[:] = np.asarray(s0.pipeline_state.qvel, np.float64)
     mujoco.mj_forward(m, d)
-    obs_of = jax.jit(lambda q, v: env._obs_fn(mjx.make_data(env.sys).replace(qpos=q, qvel=v)))
+    obs_of = jax.jit(env.observation)
     filt = None if env.ctrl_fn is None else jax.jit(env.ctrl_fn)
     c_qpos, force = [], []
     for _ in range(steps):
         a = np.asarray(act(obs_of(jnp.asarray(d.qpos, jnp.float32),
                                   jnp.asarray(d.qvel, jnp.float32))), np.float64)
         target = np.asarray(env.ctrl_from_action(a), np.float64)
-        for _ in range(env._n_frames):
+        for _ in range(env.n_frames):
             d.ctrl[:] = target if filt is None else np.asarray(
                 filt(d.qpos.astype(np.float32), d.qvel.astype(np.float32),
                      target.astype(np.float32)), np.float64)
@@ -152,7 +151,7 @@ def play_policy(env, policy, steps: int) -> dict:
     return {"steps": steps, "mjx": summary(qpos), "mjx_done_at": first_done, "mujoco_c": c}
 
 
-def train(env, settings: dict, seed: int = 0, play: bool = False) -> dict:
+def train(env, settings: dict, label: str, seed: int = 0, play: bool = False) -> dict:
     from brax.training.agents.ppo import train as ppo
 
     marks = []   # (wall time, steps, metrics) at each progress call
@@ -174,7 +173,7 @@ def train(env, settings: dict, seed: int = 0, play: bool = False) -> dict:
         compile_s = max(first_epoch_s - (marks[1][1] - marks[0][1]) / steady, 0.0)
     out = {"sps": steady, "compile_s": compile_s, "wall_s": wall, "evals": evals,
            "steps": [s for _, s, _ in marks]}
-    print(f"  trained: eval returns {[round(e, 3) for e in evals]}, {wall:.0f} s, "
+    print(f"  {label}: eval returns {[round(e, 3) for e in evals]}, {wall:.0f} s, "
           f"{steady} env steps/s", flush=True)
     if play:
         out["played"] = play_policy(env, make_policy(params, deterministic=True),
@@ -199,19 +198,15 @@ def main():
         settings["num_timesteps"] = args.steps
     rec = Recorder("brax_ppo", quick=args.quick, peers=("brax",))
     ours_env, peer_env, peer_name = make_envs(robot, args.max_torque)
-    ours = train(ours_env, settings, args.seed, play=True)
-    print(f"  {robot}: eval returns {[round(e, 3) for e in ours['evals']]}, "
-          f"{ours['wall_s']:.0f} s", flush=True)
+    ours = train(ours_env, settings, robot, args.seed, play=True)
     print(f"  {robot}: the learnt policy played in MJX and in MuJoCo C: {ours['played']}",
           flush=True)
-    peer = ({"sps": None, "evals": None, "wall_s": None, "compile_s": None} if args.no_peer
-            else train(peer_env, settings, args.seed))
-    if not args.no_peer:
-        print(f"  {peer_name}: eval returns {[round(e, 3) for e in peer['evals']]}, "
-              f"{peer['wall_s']:.0f} s", flush=True)
+    if args.no_peer:
+        peer_name, peer = None, {"sps": None, "evals": None, "wall_s": None, "compile_s": None}
     else:
-        peer_name = None
-    extra = {"settings": settings, "max_torque": args.max_torque, "ours_evals": ours["evals"], "peer_evals": peer["evals"],
+        peer = train(peer_env, settings, peer_name, args.seed)
+    extra = {"settings": settings, "max_torque": args.max_torque, "ours_evals": ours["evals"],
+             "peer_evals": peer["evals"],
              "ours_wall_s": ours["wall_s"], "peer_wall_s": peer["wall_s"],
              "peer_compile_s": peer["compile_s"], "eval_steps": ours["steps"],
              "ours_policy_played": ours["played"]}

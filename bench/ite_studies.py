@@ -62,6 +62,7 @@ are), with the same seed, budget of gaits and batch; then ``jaxmdrl ite`` on bot
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import subprocess
 import sys
@@ -254,44 +255,73 @@ def robust_maps(out: str, draws: int, evals: int, batch: int, seed: int) -> int:
     return 0
 
 
-def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
+def _best_and_random(m, top: int, random: int) -> tuple[np.ndarray, dict]:
+    """A map's valid cells by fitness, best first, and two groups of them: the ``top`` best
+    and ``random`` drawn at random (seed 0)."""
+    fit = np.where(np.isfinite(m["fitness"]), m["fitness"], -np.inf)
+    order = np.argsort(-fit)[: int(np.isfinite(fit).sum())]
+    return order, {f"{top} best": order[:top],
+                   f"{random} random": np.random.default_rng(0).choice(
+                       order, min(random, order.size), replace=False)}
+
+
+@functools.cache
+def _intact():
+    """The model and start state of every evaluation (``rollout_spec``), with one MjData."""
+    import mujoco
+
+    spec = hexapod.rollout_spec()
+    return spec, mujoco.MjData(spec.model)
+
+
+def _replay_intact(genotype, on_step) -> float:
+    """Replay a gait on the intact robot in MuJoCo C from the evaluations' start state,
+    calling ``on_step(t, model, data)`` after every physics step; returns the forward
+    distance."""
     import jax.numpy as jnp
     import mujoco
 
+    spec, data = _intact()
+    model, (qpos0, qvel0) = spec.model, spec.initial_state()
+    ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), spec.nstep))[0]
+    mujoco.mj_resetData(model, data)
+    data.qpos[:], data.qvel[:] = qpos0, qvel0
+    for t in range(spec.nstep):
+        data.ctrl[:] = ctrl[t]
+        mujoco.mj_step(model, data)
+        on_step(t, model, data)
+    return float(data.qpos[0] - qpos0[0])
+
+
+def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
+    import mujoco
+
     m = np.load(map_path)
-    fit = np.where(np.isfinite(m["fitness"]), m["fitness"], -np.inf)
-    order = np.argsort(-fit)[: int(np.isfinite(fit).sum())]
+    order, groups = _best_and_random(m, top, top)
     prior_rank = {int(c): r for r, c in enumerate(order)}
-    groups = {f"{top} best": order[:top],
-              f"{top} random": np.random.default_rng(0).choice(order, min(top, order.size),
-                                                             replace=False)}
     oracle = _oracle_table(map_path)
     if oracle is not None:
         for leg in range(hexapod.N_LEGS):
             dist = oracle[f"leg-{leg}"][order]
             groups[f"leg-{leg} band"] = order[dist >= 0.9 * dist.max()]
-    spec = hexapod.rollout_spec()          # the model and start state of every evaluation
-    model, (qpos0, qvel0) = spec.model, spec.initial_state()
-    data = mujoco.MjData(model)
+    model = _intact()[0].model
     gid = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
     sides = [(0, 1), (1, 2), (3, 4), (4, 5)]   # neighbours along each side of the torso
     parts = ("femur", "tibia", "foot")
     pairs = [(gid(f"{p}{a}"), gid(f"{q}{b}")) for a, b in sides for p in parts for q in parts]
-    nstep = spec.nstep
     fromto = np.zeros(6)
 
     def smallest_gap(genotype):
-        ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), nstep))[0]
-        mujoco.mj_resetData(model, data)
-        data.qpos[:], data.qvel[:] = qpos0, qvel0
-        gap = cap
-        for t in range(nstep):
-            data.ctrl[:] = ctrl[t]
-            mujoco.mj_step(model, data)
+        gap = [cap]
+
+        def on_step(t, model, data):
             if t % 2 == 0:
                 for g1, g2 in pairs:
-                    gap = min(gap, mujoco.mj_geomDistance(model, data, g1, g2, cap, fromto))
-        return gap, data.qpos[0] - qpos0[0]
+                    gap[0] = min(gap[0], mujoco.mj_geomDistance(model, data, g1, g2, cap,
+                                                                fromto))
+
+        forward = _replay_intact(genotype, on_step)
+        return gap[0], forward
 
     for name, cells in groups.items():
         gaps, forward = np.array([smallest_gap(m["genotypes"][c]) for c in cells]).T
@@ -306,29 +336,16 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
 
 
 def servo_forces(map_path: str, top: int = 50, random: int = 150, stall: float = 2.5) -> None:
-    import jax.numpy as jnp
-    import mujoco
-
     m = np.load(map_path)
-    fit = np.where(np.isfinite(m["fitness"]), m["fitness"], -np.inf)
-    order = np.argsort(-fit)[: int(np.isfinite(fit).sum())]
-    groups = {f"{top} best": order[:top],
-              f"{random} random": np.random.default_rng(0).choice(order, min(random, order.size),
-                                                                replace=False)}
-    spec = hexapod.rollout_spec()          # the model and start state of every evaluation
-    model, (qpos0, qvel0) = spec.model, spec.initial_state()
-    data = mujoco.MjData(model)
-    for name, cells in groups.items():
-        ctrl = np.asarray(hexapod.controls(jnp.asarray(m["genotypes"][cells]), spec.nstep))
+    for name, cells in _best_and_random(m, top, random)[1].items():
         peak, share = [], []
-        for c in ctrl:
-            mujoco.mj_resetData(model, data)
-            data.qpos[:], data.qvel[:] = qpos0, qvel0
-            step_max = np.empty(spec.nstep)
-            for t in range(spec.nstep):
-                data.ctrl[:] = c[t]
-                mujoco.mj_step(model, data)
+        for c in cells:
+            step_max = np.empty(_intact()[0].nstep)   # the largest servo force of each step
+
+            def on_step(t, model, data, step_max=step_max):
                 step_max[t] = np.abs(data.actuator_force).max()
+
+            _replay_intact(m["genotypes"][c], on_step)
             peak.append(step_max.max())
             share.append(np.mean(step_max > stall))
         print(f"{name}: largest servo force median {np.median(peak):.2f} N m, max "

@@ -57,13 +57,16 @@ ACTION_MODES = ("ctrl", "unit")
 def _device_put_sharded(shards, devices):
     """What ``jax.device_put_sharded(shards, devices)`` did: the i-th pytree of ``shards`` on
     the i-th device, stacked along a new leading axis (the replacement JAX's pmap migration
-    guide gives)."""
+    guide gives), over the project's batch mesh."""
+    from jaxmdrl import parallel
+
     devices = list(devices)
     check(len(shards) == len(devices) >= 1,
           f"device_put_sharded needs one shard per device, got {len(shards)} for {len(devices)}")
-    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
-    return jax.tree.map(lambda *a: jax.device_put(jnp.stack(a), sharding), *shards)
+    mesh = parallel.batch_mesh(devices)
+    where = devices[0] if mesh is None else jax.sharding.NamedSharding(
+        mesh, jax.sharding.PartitionSpec(parallel.BATCH_AXIS))
+    return jax.tree.map(lambda *a: jax.device_put(jnp.stack(a), where), *shards)
 
 
 def _device_put_replicated(x, devices):
@@ -113,8 +116,8 @@ class MJXEnv(Env):
 
     def __init__(self, model: mujoco.MjModel | str, reward_fn: Callable, *,
                  obs_fn: Callable | None = None, done_fn: Callable | None = None,
-                 ctrl_fn: Callable | None = None, n_frames: int = 1, action_mode: str = "ctrl", qpos0=None, qvel0=None,
-                 reset_noise: float = 0.0):
+                 ctrl_fn: Callable | None = None, n_frames: int = 1, action_mode: str = "ctrl",
+                 qpos0=None, qvel0=None, reset_noise: float = 0.0):
         from mujoco import mjx
 
         if isinstance(model, str):
@@ -173,6 +176,11 @@ class MJXEnv(Env):
         return state.replace(pipeline_state=d1, obs=self._obs_fn(d1), reward=reward, done=done,
                              metrics=metrics)
 
+    def observation(self, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+        """The observation of a state given as qpos [nq], qvel [nv] (e.g. one stepped by
+        MuJoCo C), as ``reset``/``step`` compute it."""
+        return self._obs_fn(self._mjx.make_data(self.sys).replace(qpos=qpos, qvel=qvel))
+
     def ctrl_from_action(self, action: jax.Array) -> jax.Array:
         """ctrl [nu] from an action [A = nu] (see ``action_mode``)."""
         if self._action_mode == "unit":
@@ -183,6 +191,11 @@ class MJXEnv(Env):
     def observation_size(self) -> int:
         d = jax.eval_shape(lambda: self._obs_fn(self._mjx.make_data(self.sys)))
         return int(np.prod(d.shape))
+
+    @property
+    def n_frames(self) -> int:
+        """Physics steps per env step."""
+        return self._n_frames
 
     @property
     def action_size(self) -> int:

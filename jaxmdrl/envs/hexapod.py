@@ -544,11 +544,11 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     ``forcerange`` (MJX and MuJoCo C treat a clamped servo's damping differently; see
     hexapod.xml), and IT&E's gaits use it too: of the shipped map's 50 best gaits, the
     largest servo force of a 5-s episode is a median 6.5 N m (MuJoCo C, 2026-12-23), and
-    some servo is above 2.5 N m in about 10 % of the steps (``bench/ite_studies.py forces``). PPO on this env without a limit
-    (``bench/brax_ppo.py``, one H100, 2026-12-23, 5.3M steps) learnt a bounding gait of
-    2.1 m/s in MJX and 2.3 m/s when the same policy drives MuJoCo C, against 0.1-0.3 m/s
-    for IT&E's gaits; its servo forces were not recorded. The limit makes another robot
-    than the one the maps are built on.
+    some servo is above 2.5 N m in about 10 % of the steps (``bench/ite_studies.py
+    forces``). PPO on this env without a limit (``bench/brax_ppo.py``, one H100,
+    2026-12-23, 5.3M steps) learnt a bounding gait of 2.1 m/s in MJX and 2.3 m/s when the
+    same policy drives MuJoCo C, against 0.1-0.3 m/s for IT&E's gaits; its servo forces
+    were not recorded. The limit makes another robot than the one the maps are built on.
 
     brax's trainers run on it inside ``jaxmdrl.envs.brax_env.trainer_compat()``
     (``bench/brax_ppo.py`` trains PPO on it against brax's ant). That is GPU work: on a
