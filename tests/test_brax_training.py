@@ -10,10 +10,18 @@ Measured on the 2-core CPU (2026-12-23, cold, each trainer ~50 s, mostly compila
 deterministic evaluations of 16 episodes, optimum 14.29: PPO, 20,000 steps, seed 0: 0.0 ->
 3.6 -> 12.2; SAC, 6,000 steps, seed 0: 0.0 -> 12.0 -> 13.2. With brax's default stochastic
 evaluation, PPO seeds 0 / 1 / 2 end at 11.7 / 9.0 / 10.6 and SAC (6,000 steps) at 12.2 /
-11.9 / 10.9.
+11.9 / 10.9. PPO on two forced CPU devices (brax pmaps its training over both, with the
+state placed by ``trainer_compat``'s ``device_put_replicated``): 0.0 -> 3.8 -> 12.2, in a
+subprocess of ~60 s.
 """
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -26,10 +34,14 @@ from jaxmdrl.envs.brax_env import MJXEnv, trainer_compat
 EPISODE = 20
 
 
-@pytest.fixture(scope="module")
-def env():
+def make_env():
     return MJXEnv(mj_model("cartpole"), reward_fn=lambda d0, d1, a: jnp.tanh(d1.qpos[0]),
                   n_frames=5, action_mode="unit")
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env()
 
 
 def episode_return(env, policy):
@@ -50,6 +62,10 @@ def episode_return(env, policy):
 
 @pytest.fixture(scope="module")
 def optimum(env):
+    return optimum_of(env)
+
+
+def optimum_of(env):
     best = episode_return(env, lambda obs: jnp.ones(1))
     assert episode_return(env, lambda obs: jnp.zeros(1)) == 0.0
     assert episode_return(env, lambda obs: -jnp.ones(1)) == pytest.approx(-best, rel=1e-5)
@@ -88,7 +104,8 @@ def test_trainer_compat_replicates_and_restores():
     assert {name: name in vars(jax) for name in names} == had
 
 
-def test_ppo_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
+def train_ppo(env):
+    """brax's PPO, 20,000 steps: (deterministic evaluation returns, learnt policy)."""
     from brax.training.agents.ppo import train as ppo
 
     evals = []
@@ -98,7 +115,46 @@ def test_ppo_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
             batch_size=16, num_minibatches=4, unroll_length=10, num_updates_per_batch=2,
             num_evals=3, num_eval_envs=16, deterministic_eval=True, seed=0,
             progress_fn=lambda step, m: evals.append(float(m["eval/episode_reward"])))
-    check_learnt(env, optimum, evals, make_policy(params, deterministic=True))
+    return evals, make_policy(params, deterministic=True)
+
+
+def test_ppo_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
+    check_learnt(env, optimum, *train_ppo(env))
+
+
+# brax's PPO on two (forced) CPU devices: its training state goes through
+# jax.device_put_replicated onto both and its pmapped steps run on both, as on a machine with
+# two GPUs. XLA_FLAGS must be set before JAX starts, hence a subprocess.
+TWO_DEVICES = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    sys.path.insert(0, sys.argv[1])
+    import test_brax_training as t
+    from jaxmdrl.envs.brax_env import trainer_compat
+    assert jax.local_device_count() == 2, jax.devices()
+    with trainer_compat():
+        state = jax.device_put_replicated({"w": jax.numpy.arange(3.0)}, jax.local_devices())
+        placed = sorted(s.device.id for s in state["w"].addressable_shards)
+    env = t.make_env()
+    optimum = t.optimum_of(env)
+    evals, policy = t.train_ppo(env)
+    t.check_learnt(env, optimum, evals, policy)
+    print(json.dumps({"evals": evals, "optimum": optimum, "placed": placed}))
+    """
+)
+
+
+def test_ppo_learns_on_two_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, os.path.dirname(__file__)],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(out)
+    assert out["placed"] == [0, 1]
+    assert out["evals"][-1] >= 0.5 * out["optimum"]
 
 
 def test_sac_learns_on_an_mjx_env(env, optimum, allow_key_reuse):

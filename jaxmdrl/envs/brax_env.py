@@ -31,7 +31,8 @@ brax's trainers under JAX >= 0.10: brax 0.14 (the newest release) still calls
 0.10 removed, so ``ppo.train`` and ``sac.train`` stop with an ``AttributeError`` on any
 environment (google/brax#671, where the advice is to downgrade JAX). Run them inside
 :func:`trainer_compat` instead (tests/test_brax_training.py: PPO and SAC learn on an MJX
-cart-pole task; ``bench/brax_ppo.py``: PPO on the hexapod)::
+cart-pole task, PPO also pmapped over two CPU devices; ``bench/brax_ppo.py``: PPO on the
+hexapod)::
 
     from brax.training.agents.ppo import train as ppo
     with trainer_compat():
