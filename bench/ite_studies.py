@@ -40,7 +40,7 @@ same oracle tables), writing its JSON to OUT.
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
-    python bench/ite_studies.py forces [MAP.npz]
+    python bench/ite_studies.py forces [--max-torque 2.5] [MAP.npz]
     python bench/ite_studies.py robust --out DIR [--draws 4] [--backend mjx] [MAP.npz]
     python bench/ite_studies.py robust --build --out DIR [--draws 4] [--evals 262144]
                                        [--batch 4096] [--seed 0]
@@ -51,7 +51,12 @@ robot in MuJoCo C and prints the largest servo force of the episode (``actuator_
 kp (ctrl - q) - kv qdot) and the share of steps in which some servo exceeds 2.5 N m (about the
 MX-28's stall torque). Measured on the shipped map (2-core CPU, 2026-12-23, about 1 minute):
 the 50 best peak at a median 6.5 N m (max 7.9) and exceed 2.5 N m in a median 10 % of the
-steps; 150 random gaits 6.6 N m and 8 %.
+steps; 150 random gaits 6.6 N m and 8 %. ``--max-torque NM`` also replays each gait with
+every servo's stiffness term held within NM (``hexapod.servo_target_reach``, the rule of
+``hexapod.brax_env(max_torque=...)``) and prints how much of its distance it keeps. With
+2.5 N m (2026-12-24, 7 s): all 200 stay upright; the 50 best keep a median 77 % (quartiles
+67-88 %), the best 0.614 m against 0.678 m, rank correlation with the unlimited distances
+0.43 (random gaits: 77 %, 0.82).
 
 ``robust --build`` (MJX, a GPU) builds the maps instead of re-ranking one: for a seed, a map
 with the command's own recipe (iso+line-DD, ``--physics fast``) and one whose every gait is
@@ -274,20 +279,25 @@ def _intact():
     return spec, mujoco.MjData(spec.model)
 
 
-def _replay_intact(genotype, on_step) -> float:
+def _replay_intact(genotype, on_step, max_torque: float | None = None) -> float:
     """Replay a gait on the intact robot in MuJoCo C from the evaluations' start state,
     calling ``on_step(t, model, data)`` after every physics step; returns the forward
-    distance."""
+    distance. ``max_torque`` [N m]: each servo's target is kept within reach of its joint so
+    that its stiffness torque stays within the limit (``hexapod.servo_target_reach``, the
+    rule of ``hexapod.brax_env(max_torque=...)``)."""
     import jax.numpy as jnp
     import mujoco
 
     spec, data = _intact()
     model, (qpos0, qvel0) = spec.model, spec.initial_state()
     ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), spec.nstep))[0]
+    if max_torque is not None:
+        adr, reach = hexapod.servo_target_reach(model, max_torque)
     mujoco.mj_resetData(model, data)
     data.qpos[:], data.qvel[:] = qpos0, qvel0
     for t in range(spec.nstep):
-        data.ctrl[:] = ctrl[t]
+        data.ctrl[:] = ctrl[t] if max_torque is None else np.clip(
+            ctrl[t], data.qpos[adr] - reach, data.qpos[adr] + reach)
         mujoco.mj_step(model, data)
         on_step(t, model, data)
     return float(data.qpos[0] - qpos0[0])
@@ -335,22 +345,44 @@ def leg_gaps(map_path: str, top: int = 300, cap: float = 0.05) -> None:
               flush=True)
 
 
-def servo_forces(map_path: str, top: int = 50, random: int = 150, stall: float = 2.5) -> None:
+def _forces_of(genotype, stall: float, max_torque: float | None = None):
+    """(forward distance, largest servo force, share of steps with a servo above ``stall``,
+    whether the torso stayed upright) of one MuJoCo C replay on the intact robot."""
+    spec = _intact()[0]
+    step_max = np.empty(spec.nstep)   # the largest servo force of each step
+    up = [True]
+
+    def on_step(t, model, data):
+        step_max[t] = np.abs(data.actuator_force).max()
+        up[0] &= bool(np.isfinite(data.qpos).all()) and data.xmat[1, 8] > 0   # torso z-axis up
+
+    forward = _replay_intact(genotype, on_step, max_torque)
+    return forward, step_max.max(), np.mean(step_max > stall), up[0]
+
+
+def servo_forces(map_path: str, top: int = 50, random: int = 150, stall: float = 2.5,
+                 max_torque: float | None = None) -> None:
+    from scipy.stats import spearmanr
+
     m = np.load(map_path)
     for name, cells in _best_and_random(m, top, random)[1].items():
-        peak, share = [], []
-        for c in cells:
-            step_max = np.empty(_intact()[0].nstep)   # the largest servo force of each step
-
-            def on_step(t, model, data, step_max=step_max):
-                step_max[t] = np.abs(data.actuator_force).max()
-
-            _replay_intact(m["genotypes"][c], on_step)
-            peak.append(step_max.max())
-            share.append(np.mean(step_max > stall))
-        print(f"{name}: largest servo force median {np.median(peak):.2f} N m, max "
-              f"{np.max(peak):.2f}; steps with a servo above {stall} N m: median "
-              f"{100 * np.median(share):.0f} %", flush=True)
+        free = np.array([_forces_of(m["genotypes"][c], stall)[:3] for c in cells])
+        print(f"{name}: largest servo force median {np.median(free[:, 1]):.2f} N m, max "
+              f"{np.max(free[:, 1]):.2f}; steps with a servo above {stall} N m: median "
+              f"{100 * np.median(free[:, 2]):.0f} %", flush=True)
+        if max_torque is None:
+            continue
+        lim = np.array([_forces_of(m["genotypes"][c], stall, max_torque) for c in cells])
+        kept = lim[:, 0] / free[:, 0]
+        print(f"  with servos limited to {max_torque} N m: {int(lim[:, 3].sum())} of "
+              f"{len(cells)} stay upright; distance kept: median {100 * np.median(kept):.0f} % "
+              f"(quartiles {100 * np.percentile(kept, 25):.0f}-"
+              f"{100 * np.percentile(kept, 75):.0f} %), {100 * np.mean(kept >= 0.9):.0f} % of "
+              f"the gaits keep >= 90 %; best {lim[:, 0].max():.3f} m against "
+              f"{free[:, 0].max():.3f} m; rank correlation with the unlimited distance "
+              f"{spearmanr(free[:, 0], lim[:, 0])[0]:.2f}; largest servo force median "
+              f"{np.median(lim[:, 1]):.2f} N m (the damping term kv qdot comes on top of "
+              f"the limited stiffness term)", flush=True)
 
 
 def main(argv=None) -> int:
@@ -369,6 +401,8 @@ def main(argv=None) -> int:
     lg.add_argument("map", nargs="?", default=orc.get_default("map"))
     fo = sub.add_parser("forces", help="how much torque do the map's gaits take?")
     fo.add_argument("map", nargs="?", default=orc.get_default("map"))
+    fo.add_argument("--max-torque", type=float, default=None,
+                    help="also replay each gait with its servos limited to this [N m]")
     rb = sub.add_parser("robust", help="a prior of gaits robust to small physical changes")
     rb.add_argument("map", nargs="?", default=orc.get_default("map"))
     rb.add_argument("--out", required=True, help="folder for the map and the ite JSON")
@@ -391,7 +425,12 @@ def main(argv=None) -> int:
             if a.build:
                 return robust_maps(a.out, a.draws, a.evals, a.batch, a.seed)
             return robust_prior(a.map, a.out, a.draws, backend=a.backend)
-        {"oracle": oracle_robustness, "legs": leg_gaps, "forces": servo_forces}[a.study](a.map)
+        if a.study == "forces":
+            if a.max_torque is not None and not a.max_torque > 0:
+                fo.error(f"--max-torque must be > 0 N m, got {a.max_torque}")
+            servo_forces(a.map, max_torque=a.max_torque)
+            return 0
+        {"oracle": oracle_robustness, "legs": leg_gaps}[a.study](a.map)
         return 0
     try:
         pairs = [tuple(float(v) for v in p.split(":")) for p in a.pairs]

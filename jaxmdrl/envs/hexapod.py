@@ -528,6 +528,17 @@ def tripod_genotype() -> np.ndarray:
     return g.reshape(-1)
 
 
+def servo_target_reach(model, max_torque: float) -> tuple[np.ndarray, np.ndarray]:
+    """A torque limit for position servos that have no ``forcerange``: the qpos address of
+    the joint each servo drives [nu] and how far [rad] its target may be from that joint's
+    angle so that the stiffness term ``kp (target - angle)`` stays within ``max_torque``
+    [N m]. Keeping ``ctrl`` within ``qpos[adr] +- reach`` at every physics step applies the
+    limit (``brax_env(max_torque=...)``; ``bench/ite_studies.py forces --max-torque``)."""
+    check(max_torque > 0, f"max_torque must be > 0 N m, got {max_torque}")
+    adr = np.asarray(model.jnt_qposadr[model.actuator_trnid[:, 0]])
+    return adr, np.asarray(max_torque / model.actuator_gainprm[:, 0], np.float64)
+
+
 def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
              max_torque: float | None = None):
     """The intact hexapod as a brax ``Env`` (``jaxmdrl.envs.brax_env.MJXEnv``).
@@ -540,7 +551,9 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
 
     ``max_torque`` [N m]: the servos' stiffness term ``kp (target - angle)`` is kept within
     +-max_torque by moving each target to within ``max_torque / kp`` of its joint's angle at
-    every physics step (the MX-28's stall torque is about 2.5 N m). The model has no
+    every physics step (the MX-28's stall torque is about 2.5 N m): a DC servo whose
+    voltage saturates, with the damping kv qdot (its back-EMF) on top of the limited term
+    (``servo_target_reach``). The model has no
     ``forcerange`` (MJX and MuJoCo C treat a clamped servo's damping differently; see
     hexapod.xml), and IT&E's gaits use it too: of the shipped map's 50 best gaits, the
     largest servo force of a 5-s episode is a median 6.5 N m (MuJoCo C, 2026-12-23), and
@@ -548,7 +561,10 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     forces``). PPO on this env without a limit (``bench/brax_ppo.py``, one H100,
     2026-12-23, 5.3M steps) learnt a bounding gait of 2.1 m/s in MJX and 2.3 m/s when the
     same policy drives MuJoCo C, against 0.1-0.3 m/s for IT&E's gaits; its servo forces
-    were not recorded. The limit makes another robot than the one the maps are built on.
+    were not recorded. The limit makes another robot than the one the maps are built on:
+    the shipped map's 50 best gaits, replayed with a 2.5 N m limit, all stay upright and keep
+    a median 77 % of their distance, but their order changes (rank correlation 0.43;
+    ``bench/ite_studies.py forces --max-torque 2.5``).
 
     brax's trainers run on it inside ``jaxmdrl.envs.brax_env.trainer_compat()``
     (``bench/brax_ppo.py`` trains PPO on it against brax's ant). That is GPU work: on a
@@ -575,10 +591,8 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
 
     ctrl_fn = None
     if max_torque is not None:
-        check(max_torque > 0, f"max_torque must be > 0 N m, got {max_torque}")
-        # the joint each servo drives (its qpos address) and its kp
-        adr = np.asarray(m.jnt_qposadr[m.actuator_trnid[:, 0]])
-        reach = np.asarray(max_torque / m.actuator_gainprm[:, 0], np.float32)
+        adr, reach = servo_target_reach(m, max_torque)
+        reach = reach.astype(np.float32)
 
         def ctrl_fn(qpos, qvel, ctrl):
             q = qpos[adr]
