@@ -5,8 +5,11 @@ compile time apart, and what the policy learnt.
 Cases:
 - ``hexapod`` (the default on a GPU): ``jaxmdrl.envs.hexapod.brax_env()`` (18 position
   servos, reward = forward torso speed, done when the torso tilts over) against brax's
-  ``ant`` (``backend="mjx"``). On a CPU, compiling PPO's programs for the hexapod took more
-  than 15 minutes (2-core machine, 2026-12-23): it is GPU work.
+  ``ant`` (``backend="mjx"``). On a CPU it is slow rather than impossible: with 64
+  environments PPO ran at about 3,500 env steps/s on the 2-core machine after 36 s of
+  compiling (2026-12-24). A first attempt on 2026-12-23, taken then for a compilation of
+  more than 15 minutes, was XLA:CPU wedged by batched LAPACK calls, which
+  ``trainer_compat`` now lowers one matrix at a time.
 - ``cartpole`` (``--quick``, and the default on a CPU): the cart-pole MJCF with reward
   ``tanh(x)`` (the task of tests/test_brax_training.py) against brax's
   ``inverted_pendulum``.

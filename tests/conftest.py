@@ -137,7 +137,7 @@ quiet_import_mjx()
 # from the shared compilation cache. A unit missing here counts as 20 s.
 _COST_S = {
     "test_bo.py": 186, "test_cmaes.py": 178, "test_discrepancy_hexapod.py": 159,
-    "test_blackdrops.py": 153, "test_qd.py": 129, "test_brax_training.py": 170,
+    "test_blackdrops.py": 153, "test_qd.py": 129, "test_brax_training.py": 220,
     "test_gp.py": 109, "test_rte.py": 89,
     "test_discrepancy.py": 88, "test_x64_subset.py": 79, "test_hexapod.py": 73,
     "test_ite.py": 70, "test_rte_hexapod.py": 52, "test_replicates.py": 39,

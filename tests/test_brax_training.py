@@ -168,3 +168,53 @@ def test_sac_learns_on_an_mjx_env(env, optimum, allow_key_reuse):
             grad_updates_per_step=4, num_evals=3, num_eval_envs=16, deterministic_eval=True,
             seed=0, progress_fn=lambda step, m: evals.append(float(m["eval/episode_reward"])))
     check_learnt(env, optimum, evals, make_policy(params, deterministic=True))
+
+
+# The hexapod's jit(vmap(env.step)) at 48 environments on two CPU threads: MJX's batched
+# Cholesky factorisations, spread over XLA's intra-op pool by jaxlib 0.10's LAPACK kernels,
+# wedged it for good (3 of 3 runs hung without trainer_compat's unbatched lowering,
+# 2026-12-24). The suite pins each worker to one core, where the pool has one thread and
+# cannot wedge, so the subprocess takes every core it may use first.
+WIDE_BATCH = textwrap.dedent(
+    """
+    import json, os
+    try:
+        os.sched_setaffinity(0, set(range(os.cpu_count())))
+    except (AttributeError, OSError):
+        pass
+    import jax, jax.numpy as jnp, numpy as np
+    from jaxmdrl.envs import hexapod
+    from jaxmdrl.envs.brax_env import trainer_compat
+    env = hexapod.brax_env()
+    B = 48
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), B))
+    actions = jax.random.uniform(jax.random.key(1), (3, B, 18), minval=-1.0, maxval=1.0)
+    with trainer_compat():
+        step = jax.jit(jax.vmap(env.step))
+        for a in actions:
+            s = step(s, a)
+        qpos = np.asarray(jax.block_until_ready(s.pipeline_state.qpos))
+    one = jax.jit(env.step)
+    alone = []
+    for i in (0, 17, 47):   # the same envs stepped one at a time (no batch to spread)
+        si = env.reset(jax.random.split(jax.random.key(0), B)[i])
+        for a in actions:
+            si = one(si, a[i])
+        alone.append(np.asarray(si.pipeline_state.qpos))
+    print(json.dumps({"cpus": len(os.sched_getaffinity(0)),
+                      "diff": float(np.abs(qpos[[0, 17, 47]] - np.array(alone)).max()),
+                      "moved": float(np.abs(qpos[:, 7:] - qpos[0, 7:]).max())}))
+    """
+)
+
+
+def test_hexapod_steps_a_wide_batch_on_every_core():
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", WIDE_BATCH], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(out)
+    assert out["diff"] <= 1e-5          # the batched step is the per-env step
+    assert out["moved"] > 1e-3          # different actions moved the joints differently
+

@@ -25,6 +25,10 @@ Conventions:
 - ``reset(rng)`` starts from ``qpos0`` / ``qvel0`` (default: the model's ``qpos0`` and
   zeros) plus uniform noise of half-width ``reset_noise`` on every qpos and qvel entry
   (keep it 0 for models with free or ball joints: it would denormalise their quaternions).
+- On a CPU, jit a batch of these envs (``jax.jit(jax.vmap(env.step))``) with its first call
+  inside :func:`jaxmdrl.utils.unbatched_cpu_linalg` (``trainer_compat`` does it for brax's
+  trainers): jaxlib 0.10 spreads MJX's batched Cholesky factorisations over XLA's thread
+  pool, which can then wait on itself for good (the hexapod at 48 envs, 2 cores).
 
 brax's trainers under JAX >= 0.10: brax 0.14 (the newest release) still calls
 ``jax.device_put_replicated`` (and, on some paths, ``jax.device_put_sharded``), which JAX
@@ -50,7 +54,7 @@ import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 
-from jaxmdrl.utils import check, full_precision
+from jaxmdrl.utils import check, full_precision, unbatched_cpu_linalg
 
 ACTION_MODES = ("ctrl", "unit")
 
@@ -85,12 +89,21 @@ _REMOVED = {"device_put_replicated": _device_put_replicated,
 def trainer_compat():
     """Inside this block brax's trainers run under JAX >= 0.10 (see the module docstring):
     ``jax.device_put_replicated`` and ``jax.device_put_sharded`` are provided for the
-    duration and removed again on exit. Names this JAX still has are left alone."""
+    duration and removed again on exit. Names this JAX still has are left alone.
+
+    The trainers compile their programs inside the block, so it also lowers them without
+    batched LAPACK calls on a CPU (:func:`jaxmdrl.utils.unbatched_cpu_linalg`): MJX's
+    vmapped Cholesky factorisations otherwise wedge XLA:CPU's thread pool for good under
+    jaxlib 0.10 (the known issue of :mod:`jaxmdrl.envs.backends`). The hexapod's
+    ``jit(vmap(env.step))`` hung 3 times out of 3 at 48 environments on the 2-core CPU
+    (2026-12-24), and so did PPO on it, which had been taken for a compilation of more than
+    15 minutes; other platforms are untouched."""
     added = [name for name in _REMOVED if name not in vars(jax)]
     for name in added:
         setattr(jax, name, _REMOVED[name])
     try:
-        yield
+        with unbatched_cpu_linalg():
+            yield
     finally:
         for name in added:
             delattr(jax, name)

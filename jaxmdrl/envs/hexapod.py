@@ -567,8 +567,11 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     ``bench/ite_studies.py forces --max-torque 2.5``).
 
     brax's trainers run on it inside ``jaxmdrl.envs.brax_env.trainer_compat()``
-    (``bench/brax_ppo.py`` trains PPO on it against brax's ant). That is GPU work: on a
-    2-core CPU, compiling PPO's programs for this env took more than 15 minutes.
+    (``bench/brax_ppo.py`` trains PPO on it against brax's ant), which on a CPU also lowers
+    them without batched LAPACK calls: without that, 48 or more environments wedged
+    XLA:CPU for good (jaxlib 0.10; it had been taken for a compilation of more than 15
+    minutes). PPO with 64 environments then runs at about 3,500 env steps/s on the 2-core
+    CPU, after 36 s of compiling (2026-12-24); one H200 runs 367k.
     """
     from jaxmdrl.envs.brax_env import MJXEnv
 
