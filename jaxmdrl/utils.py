@@ -266,7 +266,8 @@ def unbatched_cpu_linalg(cholesky: str = "lapack-per-matrix"):
     """While active, batched ``cholesky`` and ``triangular_solve`` on the CPU do not lower to
     jaxlib's batched LAPACK custom calls, whose kernels spread a batch over XLA's intra-op
     thread pool (``ParallelBatchMap``) and can wedge it for good when the pool is small (the
-    known issue in :mod:`jaxmdrl.envs.backends` and :mod:`jaxmdrl.discrepancy._sim`).
+    known issue in :mod:`jaxmdrl.envs.backends` and :mod:`jaxmdrl.discrepancy._sim`; brax's
+    trainers on an MJX env get it from :func:`jaxmdrl.envs.brax_env.trainer_compat`).
 
     ``triangular_solve`` always lowers to the HLO op (expanded by XLA). The default
     ``cholesky="lapack-per-matrix"`` keeps LAPACK's ``potrf`` but calls it on one matrix at a
