@@ -41,14 +41,23 @@ bench/results/h100-2026-12-23/):
   bouncing (torso height 0.11-0.26 m, standing 0.14 m). The two simulators agree, so it is
   a gait of the model, not of MJX's contacts. The model's servos have no forcerange (even
   IT&E's best gaits peak at a median 6.5 N m); ``--max-torque 2.5`` bounds them
-  (``hexapod.brax_env(max_torque=...)``). The policy's servo forces were not recorded (this
-  run predates the force columns).
+  (``hexapod.brax_env(max_torque=...)``).
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
-  the 270 s limit given to them before printing anything: training takes 169-179 s, and
-  the start-up and the MJX replay (about 100 s together in the H100 run, whose stage took
-  421 s with 179 s of training and 139 s of the ant) came on top of it, with the results
-  printed only after the replay. The limit was too short; the training's figures are now
-  printed before the replay.
+  a 270 s limit that was too short (training 169-179 s, then start-up and the MJX replay);
+  the training's figures are now printed before the replay.
+- 2-core CPU, the same hexapod settings, ``--no-peer`` (2026-12-24, seed 0; JSON and logs in
+  bench/results/cpu-2026-12-24/), 15-s episodes of the learnt policy:
+
+  | run | env steps/s (compile) | evaluation returns | MJX / MuJoCo C distance | torso height | largest servo force (95th pct of steps) |
+  |---|---|---|---|---|---|
+  | no limit | 6,969 (31 s), 861 s | 0.01 0.20 1.2 14 557 960 | 32.2 / 29.3 m | 0.11-0.23 m | 16.1 N m (14.2) |
+  | ``--max-torque 2.5`` | 6,544 (24 s), 902 s | 0.01 1.4 62 231 338 445 | 12.5 / 12.4 m | 0.11-0.16 m | 6.5 N m (5.8) |
+
+  Without a limit PPO again finds the bounding gait (2.1 m/s), and it takes 14-16 N m, about
+  six times the MX-28's stall torque. With the limit it learns a gait of 0.84 m/s without a
+  flight phase, still improving at the end; its forces above 2.5 N m are the damping term
+  kv qdot, which the limit leaves on top (the servo's back-EMF). IT&E's gaits walk 0.1-0.3
+  m/s.
 - 2-core CPU, ``--quick`` (cart-pole, 20,000 steps), two runs: 10.4k and 13.1k env steps/s
   against brax's inverted pendulum's 16.7k and 13.0k (compile 22-30 s); the learnt policy's
   MJX and MuJoCo C episodes end within 1e-7 m of each other.

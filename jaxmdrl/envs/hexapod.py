@@ -558,10 +558,11 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     hexapod.xml), and IT&E's gaits use it too: of the shipped map's 50 best gaits, the
     largest servo force of a 5-s episode is a median 6.5 N m (MuJoCo C, 2026-12-23), and
     some servo is above 2.5 N m in about 10 % of the steps (``bench/ite_studies.py
-    forces``). PPO on this env without a limit (``bench/brax_ppo.py``, one H100,
-    2026-12-23, 5.3M steps) learnt a bounding gait of 2.1 m/s in MJX and 2.3 m/s when the
-    same policy drives MuJoCo C, against 0.1-0.3 m/s for IT&E's gaits; its servo forces
-    were not recorded. The limit makes another robot than the one the maps are built on:
+    forces``). PPO on this env without a limit (``bench/brax_ppo.py``, 5.3M steps; one
+    H100 and the 2-core CPU) learnt a bounding gait of 2.1 m/s, 2.0-2.3 m/s when the same
+    policy drives MuJoCo C, whose servos peak at 16 N m; with ``max_torque=2.5`` it learnt
+    a gait of 0.84 m/s (MuJoCo C: 0.83), against 0.1-0.3 m/s for IT&E's gaits. The limit
+    makes another robot than the one the maps are built on:
     the shipped map's 50 best gaits, replayed with a 2.5 N m limit, all stay upright and keep
     a median 77 % of their distance, but their order changes (rank correlation 0.43;
     ``bench/ite_studies.py forces --max-torque 2.5``).
