@@ -52,7 +52,7 @@ kp (ctrl - q) - kv qdot) and the share of steps in which some servo exceeds 2.5 
 MX-28's stall torque). Measured on the shipped map (2-core CPU, 2026-12-23, about 1 minute):
 the 50 best peak at a median 6.5 N m (max 7.9) and exceed 2.5 N m in a median 10 % of the
 steps; 150 random gaits 6.6 N m and 8 %. ``--max-torque NM`` also replays each gait with
-every servo's stiffness term held within NM (``hexapod.servo_target_reach``, the rule of
+every servo's stiffness term held within NM (``hexapod.servo_torque_limit``, the rule of
 ``hexapod.brax_env(max_torque=...)``) and prints how much of its distance it keeps. With
 2.5 N m (2026-12-24, 7 s): all 200 stay upright; the 50 best keep a median 77 % (quartiles
 67-88 %), the best 0.614 m against 0.678 m, rank correlation with the unlimited distances
@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import math
 import os
 import subprocess
 import sys
@@ -283,7 +284,7 @@ def _replay_intact(genotype, on_step, max_torque: float | None = None) -> float:
     """Replay a gait on the intact robot in MuJoCo C from the evaluations' start state,
     calling ``on_step(t, model, data)`` after every physics step; returns the forward
     distance. ``max_torque`` [N m]: each servo's target is kept within reach of its joint so
-    that its stiffness torque stays within the limit (``hexapod.servo_target_reach``, the
+    that its stiffness torque stays within the limit (``hexapod.servo_torque_limit``, the
     rule of ``hexapod.brax_env(max_torque=...)``)."""
     import jax.numpy as jnp
     import mujoco
@@ -291,13 +292,11 @@ def _replay_intact(genotype, on_step, max_torque: float | None = None) -> float:
     spec, data = _intact()
     model, (qpos0, qvel0) = spec.model, spec.initial_state()
     ctrl = np.asarray(hexapod.controls(jnp.asarray(genotype[None]), spec.nstep))[0]
-    if max_torque is not None:
-        adr, reach = hexapod.servo_target_reach(model, max_torque)
+    limit = None if max_torque is None else hexapod.servo_torque_limit(model, max_torque)
     mujoco.mj_resetData(model, data)
     data.qpos[:], data.qvel[:] = qpos0, qvel0
     for t in range(spec.nstep):
-        data.ctrl[:] = ctrl[t] if max_torque is None else np.clip(
-            ctrl[t], data.qpos[adr] - reach, data.qpos[adr] + reach)
+        data.ctrl[:] = ctrl[t] if limit is None else limit(data.qpos, ctrl[t])
         mujoco.mj_step(model, data)
         on_step(t, model, data)
     return float(data.qpos[0] - qpos0[0])
@@ -351,10 +350,12 @@ def _forces_of(genotype, stall: float, max_torque: float | None = None):
     spec = _intact()[0]
     step_max = np.empty(spec.nstep)   # the largest servo force of each step
     up = [True]
+    cos_max = math.cos(hexapod.HexapodConfig().max_tilt)
 
     def on_step(t, model, data):
         step_max[t] = np.abs(data.actuator_force).max()
-        up[0] &= bool(np.isfinite(data.qpos).all()) and data.xmat[1, 8] > 0   # torso z-axis up
+        # the evaluations' validity rule: finite, torso tilted less than max_tilt
+        up[0] &= bool(np.isfinite(data.qpos).all()) and data.xmat[1, 8] > cos_max
 
     forward = _replay_intact(genotype, on_step, max_torque)
     return forward, step_max.max(), np.mean(step_max > stall), up[0]

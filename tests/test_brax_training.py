@@ -145,14 +145,20 @@ TWO_DEVICES = textwrap.dedent(
 )
 
 
-def test_ppo_learns_on_two_devices():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, os.path.dirname(__file__)],
-                          env=env, capture_output=True, text=True, timeout=600)
+def run_script(script: str, timeout: float, **env) -> dict:
+    """Run ``script`` in a fresh CPU-only Python (this folder as its argument, ``env`` added
+    to the environment) and return the JSON object it prints last."""
+    proc = subprocess.run([sys.executable, "-c", script, os.path.dirname(__file__)],
+                          env=dict(os.environ, JAX_PLATFORMS="cpu", **env),
+                          capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     print(out)
+    return out
+
+
+def test_ppo_learns_on_two_devices():
+    out = run_script(TWO_DEVICES, 600, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     assert out["placed"] == [0, 1]
     assert out["evals"][-1] >= 0.5 * out["optimum"]
 
@@ -209,12 +215,7 @@ WIDE_BATCH = textwrap.dedent(
 
 
 def test_hexapod_steps_a_wide_batch_on_every_core():
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", WIDE_BATCH], env=env, capture_output=True,
-                          text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    print(out)
+    out = run_script(WIDE_BATCH, 300)
     assert out["diff"] <= 1e-5          # the batched step is the per-env step
     assert out["moved"] > 1e-3          # different actions moved the joints differently
 

@@ -528,15 +528,23 @@ def tripod_genotype() -> np.ndarray:
     return g.reshape(-1)
 
 
-def servo_target_reach(model, max_torque: float) -> tuple[np.ndarray, np.ndarray]:
-    """A torque limit for position servos that have no ``forcerange``: the qpos address of
-    the joint each servo drives [nu] and how far [rad] its target may be from that joint's
-    angle so that the stiffness term ``kp (target - angle)`` stays within ``max_torque``
-    [N m]. Keeping ``ctrl`` within ``qpos[adr] +- reach`` at every physics step applies the
-    limit (``brax_env(max_torque=...)``; ``bench/ite_studies.py forces --max-torque``)."""
+def servo_torque_limit(model, max_torque: float):
+    """A torque limit for position servos that have no ``forcerange``, as a filter
+    ``limit(qpos [nq], ctrl [nu]) -> ctrl`` to apply at every physics step: each target is
+    kept within ``max_torque / kp`` of the angle of the joint its servo drives, so that the
+    stiffness term ``kp (target - angle)`` stays within ``max_torque`` [N m]. Works on NumPy
+    arrays (a MuJoCo C loop) and on JAX arrays (inside jit), in the dtype of ``qpos``
+    (``brax_env(max_torque=...)``; ``bench/ite_studies.py forces --max-torque``)."""
     check(max_torque > 0, f"max_torque must be > 0 N m, got {max_torque}")
     adr = np.asarray(model.jnt_qposadr[model.actuator_trnid[:, 0]])
-    return adr, np.asarray(max_torque / model.actuator_gainprm[:, 0], np.float64)
+    reach = np.asarray(max_torque / model.actuator_gainprm[:, 0], np.float64)
+
+    def limit(qpos, ctrl):
+        q = qpos[adr]
+        r = reach.astype(q.dtype)
+        return ctrl.clip(q - r, q + r)
+
+    return limit
 
 
 def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
@@ -553,7 +561,7 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     +-max_torque by moving each target to within ``max_torque / kp`` of its joint's angle at
     every physics step (the MX-28's stall torque is about 2.5 N m): a DC servo whose
     voltage saturates, with the damping kv qdot (its back-EMF) on top of the limited term
-    (``servo_target_reach``). The model has no
+    (``servo_torque_limit``). The model has no
     ``forcerange`` (MJX and MuJoCo C treat a clamped servo's damping differently; see
     hexapod.xml), and IT&E's gaits use it too: of the shipped map's 50 best gaits, the
     largest servo force of a 5-s episode is a median 6.5 N m (MuJoCo C, 2026-12-23), and
@@ -595,12 +603,10 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
 
     ctrl_fn = None
     if max_torque is not None:
-        adr, reach = servo_target_reach(m, max_torque)
-        reach = reach.astype(np.float32)
+        limit = servo_torque_limit(m, max_torque)
 
         def ctrl_fn(qpos, qvel, ctrl):
-            q = qpos[adr]
-            return jnp.clip(ctrl, q - reach, q + reach)
+            return limit(qpos, ctrl)
 
     return MJXEnv(m, reward_fn, obs_fn=obs_fn, done_fn=done_fn, ctrl_fn=ctrl_fn,
                   n_frames=n_frames, action_mode="unit", qpos0=qpos0)
