@@ -24,9 +24,13 @@ take at that rate. The environments step different control periods (hexapod 0.03
 0.05 s), so a second row gives simulated seconds per second.
 
     python bench/brax_ppo.py [--quick] [--robot hexapod|cartpole] [--steps N]
-                             [--max-torque NM] [--no-peer] [--json out.json]
+                             [--max-torque NM] [--physics default|fast] [--no-peer]
+                             [--json out.json]
 
-The learnt deterministic policy is also played closed-loop for one episode in MJX and in
+A first pair of rows, ``step-ROBOT``, times each env's own ``jit(vmap(step))`` at the
+trainer's batch without the trainer (random held actions, 20 steps, compile apart), in env
+steps and in physics steps per second; ``--physics fast`` trains on the hexapod's GPU preset
+(``hexapod.FAST_PHYSICS``). The learnt deterministic policy is also played closed-loop for one episode in MJX and in
 MuJoCo C (float64), with the largest servo force of each physics step.
 
 Measured (2026-12-23; JSON and logs in bench/results/h200-2026-12-23/ and
@@ -58,6 +62,21 @@ bench/results/h100-2026-12-23/):
   flight phase, still improving at the end; its forces above 2.5 N m are the damping term
   kv qdot, which the limit leaves on top (the servo's back-EMF). IT&E's gaits walk 0.1-0.3
   m/s.
+- Where the hexapod's step time goes (2-core CPU, 2026-12-24, ``step-hexapod`` rows and
+  ``bench/results/cpu-2026-12-24/brax_ppo_fast_cpu.json``): at 2,048 environments its
+  ``jit(vmap(step))`` runs 10.6k env steps/s (21k physics steps/s) with the XML's solver
+  (Newton 4 / line search 6), 12.0-13.8k with ``--physics fast`` (3 / 4), 9.0k with
+  ``max_torque=2.5``; brax's ant 27.8-29.2k (139-146k physics steps/s: 14 dofs, 4 contacts,
+  24 constraint rows against the hexapod's 24 dofs, 10 contacts, 58 rows). The ant runs 1
+  Newton iteration and 4 line-search steps; with those the hexapod steps 24.6k env steps/s,
+  but then none of the shipped map's 600 gaits survives 5 s (``bench/ite_studies.py
+  solver``: the stiff position servos at a 0.015 s step need 3 iterations). PPO with
+  ``--physics fast``, ``--no-peer``: 8,725 env steps/s (compile 29 s; 1.25x the XML's
+  6,969), but in 5.3M steps this seed found no gait (evaluation returns 0.01 ... 1.98, 6 cm
+  in 15 s; the default physics' run found its gait only in the last two evaluations). On a
+  GPU, where a vmapped solver runs every iteration for the whole batch, the preset gave
+  1.4x the evaluations/s (``hexapod.FAST_PHYSICS``); PPO with it was not measured on a GPU
+  (none could be started on 2026-12-24).
 - 2-core CPU, ``--quick`` (cart-pole, 20,000 steps), two runs: 10.4k and 13.1k env steps/s
   against brax's inverted pendulum's 16.7k and 13.0k (compile 22-30 s); the learnt policy's
   MJX and MuJoCo C episodes end within 1e-7 m of each other.
@@ -68,12 +87,13 @@ from __future__ import annotations
 import statistics
 import time
 
-from _common import Recorder, parser
+from _common import Recorder, parser, time_compiled
 
 import jax
 import jax.numpy as jnp
 
 from jaxmdrl.envs.brax_env import MJXEnv, trainer_compat
+from jaxmdrl.utils import unbatched_cpu_linalg
 
 SETTINGS = {
     # Ant-style PPO settings (normalised observations, reward scaling 10, discount 0.97),
@@ -89,13 +109,13 @@ SETTINGS = {
 }
 
 
-def make_envs(robot: str, max_torque: float | None = None):
+def make_envs(robot: str, max_torque: float | None = None, physics: str = "default"):
     import brax.envs
 
     if robot == "hexapod":
         from jaxmdrl.envs import hexapod
 
-        return (hexapod.brax_env(max_torque=max_torque),
+        return (hexapod.brax_env(hexapod.physics_config(physics), max_torque=max_torque),
                 brax.envs.get_environment("ant", backend="mjx"), "brax-ant")
     from jaxmdrl.envs._episodic import mj_model
 
@@ -163,6 +183,29 @@ def play_policy(env, policy, steps: int) -> dict:
     return {"steps": steps, "mjx": summary(qpos), "mjx_done_at": first_done, "mujoco_c": c}
 
 
+def step_rate(env, batch: int, steps: int = 20) -> dict:
+    """The env's own ``jit(vmap(step))`` without a trainer: ``batch`` environments from
+    their reset states, each holding a random action in [-1, 1] for ``steps`` control
+    steps (one compiled ``lax.scan``). Env steps/s and physics steps/s (``n_frames`` per env
+    step), compile time apart."""
+    keys = jax.random.split(jax.random.key(1), batch)
+    with unbatched_cpu_linalg():
+        states = jax.jit(jax.vmap(env.reset))(keys)
+        actions = jax.random.uniform(jax.random.key(2), (batch, env.action_size),
+                                     minval=-1.0, maxval=1.0)
+
+        def hold(state, action):
+            return jax.lax.scan(lambda s, _: (env.step(s, action), None), state, None,
+                                length=steps)[0].obs   # (a constant reward would let
+                                # XLA drop the physics: brax's inverted pendulum pays 1)
+
+        compile_s, run_s, _ = time_compiled(jax.jit(jax.vmap(hold)), states, actions)
+    n_frames = int(round(float(env.dt) / float(env.sys.opt.timestep)))
+    env_sps = batch * steps / run_s
+    return {"env_steps_per_s": env_sps, "physics_steps_per_s": env_sps * n_frames,
+            "compile_s": compile_s, "n_frames": n_frames, "batch": batch}
+
+
 def train(env, settings: dict, label: str, seed: int = 0, play: bool = False) -> dict:
     from brax.training.agents.ppo import train as ppo
 
@@ -201,6 +244,9 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-torque", type=float, default=None,
                    help="hexapod: keep each servo's stiffness torque within this [N m]")
+    p.add_argument("--physics", choices=("default", "fast"), default="default",
+                   help="hexapod: the XML's solver settings or the GPU preset "
+                        "(hexapod.FAST_PHYSICS: 3 Newton iterations, a frictionless torso)")
     p.add_argument("--no-peer", action="store_true", help="train only on the jaxmdrl env")
     args = p.parse_args()
     on_cpu = jax.devices()[0].platform == "cpu"
@@ -209,15 +255,28 @@ def main():
     if args.steps:
         settings["num_timesteps"] = args.steps
     rec = Recorder("brax_ppo", quick=args.quick, peers=("brax",))
-    ours_env, peer_env, peer_name = make_envs(robot, args.max_torque)
+    ours_env, peer_env, peer_label = make_envs(robot, args.max_torque, args.physics)
+    # the physics without the trainer: each env's jit(vmap(step)) at the trainer's batch
+    # (cheap, so the peer's runs also under --no-peer; first, so a run cut short keeps it)
+    ours_step, peer_step = (step_rate(e, settings["num_envs"]) for e in (ours_env, peer_env))
+    print(f"  jit(vmap(step)) at {settings['num_envs']} envs: {robot} {ours_step}, "
+          f"{peer_label} {peer_step}", flush=True)
+    for metric in ("env_steps_per_s", "physics_steps_per_s"):
+        rec.row(f"step-{robot}", metric, "higher", ours_step[metric],
+                compile_s=ours_step["compile_s"], peer=peer_label,
+                peer_value=peer_step[metric], peer_compile_s=peer_step["compile_s"],
+                batch=settings["num_envs"], ours_n_frames=ours_step["n_frames"],
+                peer_n_frames=peer_step["n_frames"], physics=args.physics,
+                max_torque=args.max_torque)
     ours = train(ours_env, settings, robot, args.seed, play=True)
     print(f"  {robot}: the learnt policy played in MJX and in MuJoCo C: {ours['played']}",
           flush=True)
     if args.no_peer:
         peer_name, peer = None, {"sps": None, "evals": None, "wall_s": None, "compile_s": None}
     else:
-        peer = train(peer_env, settings, peer_name, args.seed)
-    extra = {"settings": settings, "max_torque": args.max_torque, "ours_evals": ours["evals"],
+        peer_name, peer = peer_label, train(peer_env, settings, peer_label, args.seed)
+    extra = {"settings": settings, "max_torque": args.max_torque, "physics": args.physics,
+             "ours_evals": ours["evals"],
              "peer_evals": peer["evals"],
              "ours_wall_s": ours["wall_s"], "peer_wall_s": peer["wall_s"],
              "peer_compile_s": peer["compile_s"], "eval_steps": ours["steps"],

@@ -1,5 +1,5 @@
 """Four hypotheses about IT&E's 90 % criterion, measured (studies, not timing benchmarks), and
-what the map's gaits ask of the servos.
+what the map's gaits ask of the servos and of the contact solver.
 
 ``servo``: does servo strength decide it?
 
@@ -41,6 +41,7 @@ same oracle tables), writing its JSON to OUT.
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
     python bench/ite_studies.py forces [--max-torque 2.5] [MAP.npz]
+    python bench/ite_studies.py solver [--backend mjx] [--map MAP.npz] [1:4 2:4 3:4]
     python bench/ite_studies.py robust --out DIR [--draws 4] [--backend mjx] [MAP.npz]
     python bench/ite_studies.py robust --build --out DIR [--draws 4] [--evals 262144]
                                        [--batch 4096] [--seed 0]
@@ -57,6 +58,20 @@ every servo's stiffness term held within NM (``hexapod.servo_torque_limit``, the
 2.5 N m (2026-12-24, 7 s): all 200 stay upright; the 50 best keep a median 77 % (quartiles
 67-88 %), the best 0.614 m against 0.678 m, rank correlation with the unlimited distances
 0.43 (random gaits: 77 %, 0.82).
+
+``solver``: how few Newton iterations does the hexapod stand? brax's ant runs 1 Newton
+iteration and 4 line-search steps per physics step, which makes its step cheap
+(``bench/brax_ppo.py``); the hexapod's XML asks for 4 / 6, its GPU preset
+(``hexapod.FAST_PHYSICS``) for 3 / 4. For each ITERATIONS:LS pair it plays the map's 300 best
+and 300 random gaits on the intact robot (native MuJoCo, or ``--backend mjx``) and prints how
+many stay valid and how far their 5-s distance moves from the XML's settings.
+Measured on the shipped map (2-core CPU, 2026-12-24, 9 s a setting): with 1 Newton
+iteration no gait survives (0 of 600 valid, native and MJX alike; MuJoCo C reports an
+unstable QACC), also with 50 line-search steps; with 2, 91 % of the best and 95 % of the
+random gaits stay valid and the distance moves by a median 12.6 / 8.3 cm (rank correlation
+0.25 / 0.62); with 3 / 4, all 600 stay valid, 1.8 / 1.1 cm (0.82 / 0.99). The hexapod's
+stiff position servos at a 0.015 s step need the iterations that the ant's torque motors at
+0.01 s do without.
 
 ``robust --build`` (MJX, a GPU) builds the maps instead of re-ranking one: for a seed, a map
 with the command's own recipe (iso+line-DD, ``--physics fast``) and one whose every gait is
@@ -386,6 +401,40 @@ def servo_forces(map_path: str, top: int = 50, random: int = 150, stall: float =
               f"the limited stiffness term)", flush=True)
 
 
+def solver_iterations(map_path: str, settings, backend: str = "native", top: int = 300,
+                      random: int = 300) -> None:
+    """How few Newton iterations the hexapod stands: the map's ``top`` best and ``random``
+    other gaits played on the intact robot with each ``(iterations, line-search
+    iterations)`` of ``settings`` against the XML's own (4 / 6)."""
+    from scipy.stats import spearmanr
+
+    m = np.load(map_path)
+    groups = _best_and_random(m, top, random)[1]
+    cells = np.concatenate(list(groups.values()))
+    genotypes = m["genotypes"][cells]
+
+    def play(**solver):
+        o = hexapod.evaluate_outcome(genotypes, None, backend=backend,
+                                     config=hexapod.HexapodConfig(**solver))
+        return np.asarray(o.forward, np.float64), np.asarray(o.valid, bool)
+
+    ref, ref_valid = play()
+    for it, ls in settings:
+        dist, valid = play(solver_iterations=it, ls_iterations=ls)
+        start = 0
+        for name, c in groups.items():
+            part = slice(start, start + c.size)
+            start += c.size
+            ok = valid[part] & ref_valid[part]
+            moved = np.abs(dist[part] - ref[part])[ok]
+            tail = (f"; the distance moves by a median {100 * np.median(moved):.1f} cm "
+                    f"(90th percentile {100 * np.percentile(moved, 90):.1f} cm), rank "
+                    f"correlation {spearmanr(ref[part][ok], dist[part][ok])[0]:.2f}"
+                    if ok.sum() > 2 else "")
+            print(f"Newton {it} / line search {ls}, {backend}, {name}: "
+                  f"{int(valid[part].sum())} of {c.size} valid{tail}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="study", required=True)
@@ -404,6 +453,11 @@ def main(argv=None) -> int:
     fo.add_argument("map", nargs="?", default=orc.get_default("map"))
     fo.add_argument("--max-torque", type=float, default=None,
                     help="also replay each gait with its servos limited to this [N m]")
+    so = sub.add_parser("solver", help="how few Newton iterations does the hexapod stand?")
+    so.add_argument("settings", nargs="*", default=["1:4", "2:4", "3:4"],
+                    help="ITERATIONS:LS_ITERATIONS pairs (default 1:4 2:4 3:4)")
+    so.add_argument("--map", default=orc.get_default("map"))
+    so.add_argument("--backend", choices=("native", "mjx"), default="native")
     rb = sub.add_parser("robust", help="a prior of gaits robust to small physical changes")
     rb.add_argument("map", nargs="?", default=orc.get_default("map"))
     rb.add_argument("--out", required=True, help="folder for the map and the ite JSON")
@@ -417,6 +471,16 @@ def main(argv=None) -> int:
     rb.add_argument("--seed", type=int, default=0)
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
+    if a.study == "solver":
+        try:
+            settings = [tuple(int(v) for v in x.split(":")) for x in a.settings]
+            assert all(len(x) == 2 and min(x) >= 1 for x in settings)
+        except (ValueError, AssertionError):
+            so.error("each setting is ITERATIONS:LS_ITERATIONS, two integers >= 1, e.g. 3:4")
+        if not os.path.exists(a.map):
+            so.error(f"no map at {a.map}")
+        solver_iterations(a.map, settings, a.backend)
+        return 0
     if a.study in ("oracle", "legs", "robust", "forces"):
         if not os.path.exists(a.map):
             ap.error(f"no map at {a.map}")

@@ -123,6 +123,9 @@ class HexapodConfig:
 # 1.1 cm for 300 others (corr 0.98). MJX and MuJoCo C agree less with the unconverged
 # solver (8 random gaits: 5 within 1 cm, all within 2.8 cm; 7 of 8 within 1 cm at the XML's
 # settings). A map built with it is a map of that physics: adapt with the same preset.
+# Fewer iterations do not hold: with 2, 5-9 % of those gaits diverge and the rest move by
+# 8-13 cm; with 1 (brax's ant's setting) all 600 diverge, in MJX and MuJoCo C alike
+# (bench/ite_studies.py solver, 2026-12-24).
 FAST_PHYSICS = {"solver_iterations": 3, "ls_iterations": 4, "torso_condim": 1, "unroll": 4}
 PHYSICS = ("default", "fast")
 
@@ -580,7 +583,10 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     them without batched LAPACK calls: without that, 48 or more environments wedged
     XLA:CPU for good (jaxlib 0.10; it had been taken for a compilation of more than 15
     minutes). PPO with 64 environments then runs at about 3,500 env steps/s on the 2-core
-    CPU, after 36 s of compiling (2026-12-24); one H200 runs 367k.
+    CPU, after 36 s of compiling (2026-12-24); one H200 runs 367k. Pass
+    ``physics_config("fast")`` as ``config`` for the GPU preset's solver (on the 2-core CPU,
+    PPO at 2,048 environments 8.7k env steps/s against 7.0k; ``bench/brax_ppo.py
+    --physics fast``).
     """
     from jaxmdrl.envs.brax_env import MJXEnv
 
