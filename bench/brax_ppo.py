@@ -30,8 +30,9 @@ take at that rate. The environments step different control periods (hexapod 0.03
 A first pair of rows, ``step-ROBOT``, times each env's own ``jit(vmap(step))`` at the
 trainer's batch without the trainer (random held actions, 20 steps, compile apart), in env
 steps and in physics steps per second; ``--physics fast`` trains on the hexapod's GPU preset
-(``hexapod.FAST_PHYSICS``). The learnt deterministic policy is also played closed-loop for one episode in MJX and in
-MuJoCo C (float64), with the largest servo force of each physics step.
+(``hexapod.FAST_PHYSICS``). The learnt deterministic policy is also played closed-loop for
+one episode in MJX and in MuJoCo C (float64), with the largest servo force of each physics
+step.
 
 Measured (2026-12-23; JSON and logs in bench/results/h200-2026-12-23/ and
 bench/results/h100-2026-12-23/):
@@ -251,6 +252,10 @@ def main():
     args = p.parse_args()
     on_cpu = jax.devices()[0].platform == "cpu"
     robot = args.robot or ("cartpole" if args.quick or on_cpu else "hexapod")
+    if robot != "hexapod" and (args.max_torque is not None or args.physics != "default"):
+        p.error("--max-torque and --physics apply to the hexapod only (add --robot hexapod)")
+    if args.max_torque is not None and not args.max_torque > 0:
+        p.error(f"--max-torque must be > 0 N m, got {args.max_torque}")
     settings = dict(SETTINGS[robot])
     if args.steps:
         settings["num_timesteps"] = args.steps
