@@ -50,6 +50,22 @@ bench/results/h100-2026-12-23/):
 - Two H200 runs with ``--no-peer`` (without and with ``--max-torque 2.5``) each stopped at
   a 270 s limit that was too short (training 169-179 s, then start-up and the MJX replay);
   the training's figures are now printed before the replay.
+- One H200, 2026-12-24, one machine (bench/results/h200-2026-12-24/; ant's rows repeat
+  the 12-23 run within 1 %):
+
+  | run | ``step-hexapod``: env steps/s (ant) | PPO env steps/s (ant), compile | evaluation returns | 15 s of the policy, MJX / MuJoCo C | largest servo force |
+  |---|---|---|---|---|---|
+  | XML physics, ``--steps 1000000`` (cut in its replay) | 501k (1,076k), 0.47x | 363k | - | - | - |
+  | XML physics, ``--max-torque 2.5`` | 502k (1,067k), 0.47x | 369k, 51 s | 0.01 2.5 106 231 322 454 | 13.1 / 13.7 m | 7.8 N m |
+  | ``--physics fast`` | 722k (1,056k), 0.68x | 488k (562k), 0.87x, 51 s | 0.01 0.02 0.85 0.06 4.1 198 | 4.5 / 17.9 m | 16.2 N m |
+
+  The preset makes the physics 1.44x and PPO 1.33x faster (0.87x the ant instead of
+  0.66x), but what PPO learnt on it does not transfer: the same policy drives MuJoCo C
+  (with the same 3 / 4 solver settings) 17.9 m instead of 4.5 m, with the torso down to
+  1.7 cm above the floor. The unconverged solver's MJX and C answers part (see
+  ``hexapod.FAST_PHYSICS``), and a closed-loop policy finds and exploits the difference; at
+  the XML's settings the two agree within 4 % (13.1 / 13.7 m). With the torque limit the
+  GPU run learns what the CPU run learnt (0.84-0.88 m/s, servo forces within 7.8 N m).
 - 2-core CPU, the same hexapod settings, ``--no-peer`` (2026-12-24, seed 0; JSON and logs in
   bench/results/cpu-2026-12-24/), 15-s episodes of the learnt policy:
 
@@ -75,9 +91,8 @@ bench/results/h100-2026-12-23/):
   ``--physics fast``, ``--no-peer``: 8,725 env steps/s (compile 29 s; 1.25x the XML's
   6,969), but in 5.3M steps this seed found no gait (evaluation returns 0.01 ... 1.98, 6 cm
   in 15 s; the default physics' run found its gait only in the last two evaluations). On a
-  GPU, where a vmapped solver runs every iteration for the whole batch, the preset gave
-  1.4x the evaluations/s (``hexapod.FAST_PHYSICS``); PPO with it was not measured on a GPU
-  (none could be started on 2026-12-24).
+  GPU, where a vmapped solver runs every iteration for the whole batch, the preset gives
+  1.44x the physics steps (above).
 - 2-core CPU, ``--quick`` (cart-pole, 20,000 steps), two runs: 10.4k and 13.1k env steps/s
   against brax's inverted pendulum's 16.7k and 13.0k (compile 22-30 s); the learnt policy's
   MJX and MuJoCo C episodes end within 1e-7 m of each other.

@@ -584,9 +584,11 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     XLA:CPU for good (jaxlib 0.10; it had been taken for a compilation of more than 15
     minutes). PPO with 64 environments then runs at about 3,500 env steps/s on the 2-core
     CPU, after 36 s of compiling (2026-12-24); one H200 runs 367k. Pass
-    ``physics_config("fast")`` as ``config`` for the GPU preset's solver (on the 2-core CPU,
-    PPO at 2,048 environments 8.7k env steps/s against 7.0k; ``bench/brax_ppo.py
-    --physics fast``).
+    ``physics_config("fast")`` as ``config`` for the GPU preset's solver: PPO at 2,048
+    environments runs 1.25x faster on the 2-core CPU and 1.33x on one H200 (488k env
+    steps/s), but a policy learnt there may not transfer: one drove MuJoCo C 17.9 m where MJX
+    went 4.5 m (``bench/brax_ppo.py --physics fast``, 2026-12-24); at the XML's settings the
+    two agree within 4 %.
     """
     from jaxmdrl.envs.brax_env import MJXEnv
 
