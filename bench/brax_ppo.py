@@ -63,9 +63,11 @@ bench/results/h100-2026-12-23/):
   0.66x), but what PPO learnt on it does not transfer: the same policy drives MuJoCo C
   (with the same 3 / 4 solver settings) 17.9 m instead of 4.5 m, with the torso down to
   1.7 cm above the floor. The unconverged solver's MJX and C answers part (see
-  ``hexapod.FAST_PHYSICS``), and a closed-loop policy finds and exploits the difference; at
-  the XML's settings the two agree within 4 % (13.1 / 13.7 m). With the torque limit the
-  GPU run learns what the CPU run learnt (0.84-0.88 m/s, servo forces within 7.8 N m).
+  ``hexapod.FAST_PHYSICS``), and a closed-loop policy, which feeds each answer back into its
+  next action, carries them apart; at the XML's settings the two agreed within 4-11 % on
+  every policy learnt (13.1 / 13.7 m here, 31.4 / 34.9 m and 32.2 / 29.3 m in the other
+  runs). With the torque limit the GPU run learns what the CPU run learnt (0.84-0.88 m/s,
+  servo forces within 7.8 N m).
 - 2-core CPU, the same hexapod settings, ``--no-peer`` (2026-12-24, seed 0; JSON and logs in
   bench/results/cpu-2026-12-24/), 15-s episodes of the learnt policy:
 

@@ -588,7 +588,7 @@ def brax_env(config: HexapodConfig = HexapodConfig(), n_frames: int = 2,
     environments runs 1.25x faster on the 2-core CPU and 1.33x on one H200 (488k env
     steps/s), but a policy learnt there may not transfer: one drove MuJoCo C 17.9 m where MJX
     went 4.5 m (``bench/brax_ppo.py --physics fast``, 2026-12-24); at the XML's settings the
-    two agree within 4 %.
+    two agreed within 4-11 % on every learnt policy (13.1 / 13.7 m, 31.4 / 34.9 m).
     """
     from jaxmdrl.envs.brax_env import MJXEnv
 
