@@ -125,7 +125,9 @@ class HexapodConfig:
 # settings). A map built with it is a map of that physics: adapt with the same preset.
 # Fewer iterations do not hold: with 2, 5-9 % of those gaits diverge and the rest move by
 # 8-13 cm; with 1 (brax's ant's setting) all 600 diverge, in MJX and MuJoCo C alike
-# (bench/ite_studies.py solver, 2026-12-24).
+# (bench/ite_studies.py solver, 2026-12-24). Closed loop the two simulators part further:
+# a PPO policy trained on this preset went 4.5 m in 15 s in MJX and 17.9 m in MuJoCo C
+# with the same settings (bench/brax_ppo.py --physics fast, one H200).
 FAST_PHYSICS = {"solver_iterations": 3, "ls_iterations": 4, "torso_condim": 1, "unroll": 4}
 PHYSICS = ("default", "fast")
 
