@@ -261,6 +261,15 @@ def quiet_import_mjx():
     return mjx
 
 
+_UNBATCHED_DEPTH = [0]   # how many unbatched_cpu_linalg blocks are active (they nest)
+
+
+def unbatched_cpu_linalg_active() -> bool:
+    """Whether programs lowered now avoid batched LAPACK calls on the CPU (inside
+    :func:`unbatched_cpu_linalg`)."""
+    return _UNBATCHED_DEPTH[0] > 0
+
+
 @contextlib.contextmanager
 def unbatched_cpu_linalg(cholesky: str = "lapack-per-matrix"):
     """While active, batched ``cholesky`` and ``triangular_solve`` on the CPU do not lower to
@@ -312,9 +321,11 @@ def unbatched_cpu_linalg(cholesky: str = "lapack-per-matrix"):
             return mlir.lower_fun(loop, multiple_results=False)(ctx, x)
 
         table[linalg.cholesky_p] = entry(per_matrix, lapack.inline)
+    _UNBATCHED_DEPTH[0] += 1
     try:
         yield
     finally:
+        _UNBATCHED_DEPTH[0] -= 1
         table.pop(linalg.cholesky_p, None)
         table.update(saved)
 

@@ -155,6 +155,36 @@ def test_mjx_rollout_lowers_without_batched_lapack_calls(damaged_batch):
         assert calls and "stablehlo.triangular_solve" in rollout
 
 
+def test_an_unguarded_mjx_trace_that_could_wedge_warns():
+    """A jit of ``evaluate_fn(backend="mjx")`` of the user's own, traced for a CPU outside
+    ``unbatched_cpu_linalg()``, warns at B = 48 (where the hexapod's batched step hung 3 of 3
+    times, tests/test_brax_training.py) and not at B = 8 (jaxlib keeps such a batch on one
+    thread) nor inside the guard. Tracing and lowering only (2-step episodes, no compile)."""
+    import contextlib
+    import warnings
+
+    from jaxmdrl.utils import unbatched_cpu_linalg
+
+    cfg = H.HexapodConfig(episode_s=0.03)
+
+    def runtime_warnings(batch, guard):
+        run = H.evaluate_fn(cfg, backend="mjx")   # a fresh function: traced anew each time
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with unbatched_cpu_linalg() if guard else contextlib.nullcontext():
+                jax.jit(run).lower(jnp.full((batch, H.GENOTYPE_DIM), 0.5), H.intact())
+        return [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+
+    unguarded = runtime_warnings(48, guard=False)
+    if jax.default_backend() == "cpu":
+        assert len(unguarded) == 1 and "unbatched_cpu_linalg()" in unguarded[0], unguarded
+        assert unguarded[0].startswith("48 MJX environments")
+    else:  # other platforms lower to their own solvers: nothing to warn about
+        assert unguarded == []
+    assert runtime_warnings(48, guard=True) == []
+    assert runtime_warnings(8, guard=False) == []
+
+
 def test_backends_agree(damaged_batch):
     """Tolerance: MJX runs in float32, MuJoCo C in float64, and legged contact amplifies the
     difference over 5 s; the gaits are deterministic, so we require |dx|, |dy| <= 1 cm and

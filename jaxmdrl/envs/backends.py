@@ -40,7 +40,9 @@ calls, 1.26 s against 1.54 s; XLA's HLO Cholesky also prevents the wedge but too
 ``jaxmdrl map-elites --backend mjx``, whose driver traces MJX into its own compiled chunks,
 lowers them the same way. A program of yours that jits :func:`mjx_rollout_fn` (or
 ``hexapod.evaluate_fn``) into its own function should make its first call inside
-``unbatched_cpu_linalg()`` on a CPU. On a CPU the native backend (the default, ``"auto"``)
+``unbatched_cpu_linalg()`` on a CPU; traced outside it at a batch that can wedge, it warns
+(``RuntimeWarning``; a jit of ``hexapod.evaluate_fn(backend="mjx")`` at B = 600 hung for
+25 minutes at 1 % CPU on 2026-12-24 before this warning existed). On a CPU the native backend (the default, ``"auto"``)
 is faster anyway: 8.7-14x MJX at B = 64..4096 (bench/results/cpu-2026-12-22/).
 
 Time convention (both backends): the features of step ``t`` are computed from the state
@@ -52,6 +54,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass as _frozen_dataclass
 from dataclasses import field as _field
@@ -62,7 +65,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxmdrl.utils import check, full_precision, unbatched_cpu_linalg
+from jaxmdrl.utils import (check, full_precision, unbatched_cpu_linalg,
+                           unbatched_cpu_linalg_active)
 
 BACKENDS = ("auto", "mjx", "native")
 REDUCTIONS = ("mean", "min", "max", "last", "any_nonfinite")
@@ -258,9 +262,32 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
 
     # physics at full float32 precision on GPUs: TensorFloat-32 products moved the hexapod's
     # 5-s distances by up to 5 % on an H100 (tests/test_ite.py's shipped-map check)
-    fn = full_precision(jax.vmap(one, in_axes=(0, 0 if batch_edit else None)))
+    batched = full_precision(jax.vmap(one, in_axes=(0, 0 if batch_edit else None)))
+
+    def fn(params, edit):
+        warn_if_cpu_lapack_may_wedge(jax.tree.leaves(params)[0].shape[0], m_base.nv)
+        return batched(params, edit)
+
     spec._cache[key] = fn
     return fn
+
+
+def warn_if_cpu_lapack_may_wedge(batch: int, nv: int) -> None:
+    """Warn (at trace time) when ``batch`` MJX environments of ``nv`` dofs are being traced
+    for a CPU outside :func:`jaxmdrl.utils.unbatched_cpu_linalg`: the known issue above.
+    jaxlib splits a batched Cholesky over the thread pool once the batch holds about 2e5
+    FLOP (n^3 / 3 each; 44 or more of the hexapod's 24 x 24 matrices), and that is where it
+    wedged; below that it runs on one thread and cannot."""
+    if jax.default_backend() != "cpu" or unbatched_cpu_linalg_active():
+        return
+    if batch * nv ** 3 / 3.0 < 2e5:
+        return
+    warnings.warn(
+        f"{batch} MJX environments traced for a CPU outside "
+        f"jaxmdrl.utils.unbatched_cpu_linalg(): jaxlib's batched LAPACK Cholesky can wedge "
+        f"XLA:CPU for good at this size; make the first call inside "
+        f"'with unbatched_cpu_linalg():' (or use the native backend, faster on a CPU)",
+        RuntimeWarning, stacklevel=3)
 
 
 def _mjx_summary(spec, params, edit, batch_edit):

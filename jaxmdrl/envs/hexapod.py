@@ -506,7 +506,8 @@ def evaluate_fn(config: HexapodConfig = HexapodConfig(), batch_damage: bool = Fa
     ``backend="mjx"`` is pure JAX (differentiable, the GPU path); ``"native"`` runs MuJoCo C
     through ``jax.pure_callback`` (the fast path on a CPU; no gradients); ``"auto"`` picks
     native on a CPU. Under ``vmap`` (e.g. over damages and seeds) both work. (MJX on a CPU
-    at large batches: see the known issue in :mod:`jaxmdrl.envs.backends`.)
+    at large batches: see the known issue in :mod:`jaxmdrl.envs.backends`; make the first call
+    inside ``jaxmdrl.utils.unbatched_cpu_linalg()``, or it warns when traced at such a batch.)
     """
     spec = rollout_spec(config)
     fn = _backends.rollout_fn(spec, backend, batch_edit=batch_damage)
