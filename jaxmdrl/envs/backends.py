@@ -42,8 +42,8 @@ lowers them the same way. A program of yours that jits :func:`mjx_rollout_fn` (o
 ``hexapod.evaluate_fn``) into its own function should make its first call inside
 ``unbatched_cpu_linalg()`` on a CPU; traced outside it at a batch that can wedge, it warns
 (``RuntimeWarning``; a jit of ``hexapod.evaluate_fn(backend="mjx")`` at B = 600 hung for
-25 minutes at 1 % CPU on 2026-12-24 before this warning existed). On a CPU the native backend (the default, ``"auto"``)
-is faster anyway: 8.7-14x MJX at B = 64..4096 (bench/results/cpu-2026-12-22/).
+25 minutes at 1 % CPU on 2026-12-24 before this warning existed). On a CPU the native
+backend (the default, ``"auto"``) is faster anyway: 8.7-14x MJX at B = 64..4096 (bench/results/cpu-2026-12-22/).
 
 Time convention (both backends): the features of step ``t`` are computed from the state
 *after* step ``t`` (qpos, qvel) and from the sensors of the forward pass *of* step ``t``
@@ -277,7 +277,8 @@ def warn_if_cpu_lapack_may_wedge(batch: int, nv: int) -> None:
     for a CPU outside :func:`jaxmdrl.utils.unbatched_cpu_linalg`: the known issue above.
     jaxlib splits a batched Cholesky over the thread pool once the batch holds about 2e5
     FLOP (n^3 / 3 each; 44 or more of the hexapod's 24 x 24 matrices), and that is where it
-    wedged; below that it runs on one thread and cannot."""
+    wedged; below that it runs on one thread and cannot. A batch that an outer ``vmap`` of
+    the caller's adds is not seen here (the trace shows one member of it)."""
     if jax.default_backend() != "cpu" or unbatched_cpu_linalg_active():
         return
     if batch * nv ** 3 / 3.0 < 2e5:
