@@ -110,6 +110,7 @@ from _common import Recorder, parser, time_compiled
 import jax
 import jax.numpy as jnp
 
+from jaxmdrl.envs import hexapod
 from jaxmdrl.envs.brax_env import MJXEnv, trainer_compat
 from jaxmdrl.utils import unbatched_cpu_linalg
 
@@ -131,8 +132,6 @@ def make_envs(robot: str, max_torque: float | None = None, physics: str = "defau
     import brax.envs
 
     if robot == "hexapod":
-        from jaxmdrl.envs import hexapod
-
         return (hexapod.brax_env(hexapod.physics_config(physics), max_torque=max_torque),
                 brax.envs.get_environment("ant", backend="mjx"), "brax-ant")
     from jaxmdrl.envs._episodic import mj_model
@@ -262,7 +261,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-torque", type=float, default=None,
                    help="hexapod: keep each servo's stiffness torque within this [N m]")
-    p.add_argument("--physics", choices=("default", "fast"), default="default",
+    p.add_argument("--physics", choices=hexapod.PHYSICS, default="default",
                    help="hexapod: the XML's solver settings or the GPU preset "
                         "(hexapod.FAST_PHYSICS: 3 Newton iterations, a frictionless torso)")
     p.add_argument("--no-peer", action="store_true", help="train only on the jaxmdrl env")
@@ -281,8 +280,6 @@ def main():
     # the physics without the trainer: each env's jit(vmap(step)) at the trainer's batch
     # (cheap, so the peer's runs also under --no-peer; first, so a run cut short keeps it)
     ours_step, peer_step = (step_rate(e, settings["num_envs"]) for e in (ours_env, peer_env))
-    print(f"  jit(vmap(step)) at {settings['num_envs']} envs: {robot} {ours_step}, "
-          f"{peer_label} {peer_step}", flush=True)
     for metric in ("env_steps_per_s", "physics_steps_per_s"):
         rec.row(f"step-{robot}", metric, "higher", ours_step[metric],
                 compile_s=ours_step["compile_s"], peer=peer_label,

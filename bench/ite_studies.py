@@ -435,6 +435,18 @@ def solver_iterations(map_path: str, settings, backend: str = "native", top: int
                   f"{int(valid[part].sum())} of {c.size} valid{tail}", flush=True)
 
 
+def colon_pairs(texts, cast, valid, parser, message: str) -> list[tuple]:
+    """``["A:B", ...]`` as ``[(cast(A), cast(B)), ...]``, each value ``valid``; otherwise
+    ``parser.error(message)`` (one line, exit 2)."""
+    try:
+        pairs = [tuple(cast(v) for v in t.split(":")) for t in texts]
+    except ValueError:
+        parser.error(message)
+    if not all(len(p) == 2 and all(valid(v) for v in p) for p in pairs):
+        parser.error(message)
+    return pairs
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="study", required=True)
@@ -471,19 +483,15 @@ def main(argv=None) -> int:
     rb.add_argument("--seed", type=int, default=0)
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
+    if getattr(a, "map", None) is not None and not os.path.exists(a.map):
+        ap.error(f"no map at {a.map}")
     if a.study == "solver":
-        try:
-            settings = [tuple(int(v) for v in x.split(":")) for x in a.settings]
-            assert all(len(x) == 2 and min(x) >= 1 for x in settings)
-        except (ValueError, AssertionError):
-            so.error("each setting is ITERATIONS:LS_ITERATIONS, two integers >= 1, e.g. 3:4")
-        if not os.path.exists(a.map):
-            so.error(f"no map at {a.map}")
+        settings = colon_pairs(a.settings, int, lambda v: v >= 1, so,
+                               "each setting is ITERATIONS:LS_ITERATIONS, two integers >= 1, "
+                               "e.g. 3:4")
         solver_iterations(a.map, settings, a.backend)
         return 0
     if a.study in ("oracle", "legs", "robust", "forces"):
-        if not os.path.exists(a.map):
-            ap.error(f"no map at {a.map}")
         if a.study == "robust":
             if a.draws < 1:
                 rb.error("--draws must be >= 1")
@@ -497,11 +505,8 @@ def main(argv=None) -> int:
             return 0
         {"oracle": oracle_robustness, "legs": leg_gaps}[a.study](a.map)
         return 0
-    try:
-        pairs = [tuple(float(v) for v in p.split(":")) for p in a.pairs]
-        assert all(len(p) == 2 and p[0] > 0 and p[1] > 0 for p in pairs)
-    except (ValueError, AssertionError):
-        sv.error("each pair is KP:KV with two positive numbers, e.g. 20:2")
+    pairs = colon_pairs(a.pairs, float, lambda v: v > 0, sv,
+                        "each pair is KP:KV with two positive numbers, e.g. 20:2")
     if not a.sensitivity and not a.out:
         sv.error("--out DIR is needed (or --sensitivity)")
     if len(pairs) > 1:   # one process per pair: the hexapod model is cached per process

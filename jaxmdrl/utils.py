@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import tempfile
+import warnings
 import zipfile
 from typing import Any
 
@@ -268,6 +269,24 @@ def unbatched_cpu_linalg_active() -> bool:
     """Whether programs lowered now avoid batched LAPACK calls on the CPU (inside
     :func:`unbatched_cpu_linalg`)."""
     return _UNBATCHED_DEPTH[0] > 0
+
+
+def warn_if_batched_cholesky_may_wedge(batch: int, n: int, what: str, hint: str = "") -> None:
+    """Warn (call it at trace time) when a program that factorises ``batch`` n x n matrices
+    at once is traced for a CPU outside :func:`unbatched_cpu_linalg`. jaxlib splits a
+    batched Cholesky over the thread pool once the batch holds about 2e5 FLOP (n^3 / 3
+    each: 44 or more 24 x 24 matrices), and that is where it wedged; below that it runs on
+    one thread and cannot. ``what`` names the batch in the message (``"MJX environments"``),
+    ``hint`` adds another way out. A batch that an outer ``vmap`` of the caller's adds is
+    not seen (the trace shows one member of it)."""
+    if jax.default_backend() != "cpu" or unbatched_cpu_linalg_active():
+        return
+    if batch * n ** 3 / 3.0 < 2e5:
+        return
+    warnings.warn(
+        f"{batch} {what} traced for a CPU outside jaxmdrl.utils.unbatched_cpu_linalg(): "
+        f"jaxlib's batched LAPACK Cholesky can wedge XLA:CPU for good at this size; make the "
+        f"first call inside 'with unbatched_cpu_linalg():'{hint}", RuntimeWarning, stacklevel=3)
 
 
 @contextlib.contextmanager

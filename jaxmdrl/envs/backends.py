@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import os
 import threading
-import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass as _frozen_dataclass
 from dataclasses import field as _field
@@ -66,7 +65,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.utils import (check, full_precision, unbatched_cpu_linalg,
-                           unbatched_cpu_linalg_active)
+                           warn_if_batched_cholesky_may_wedge)
 
 BACKENDS = ("auto", "mjx", "native")
 REDUCTIONS = ("mean", "min", "max", "last", "any_nonfinite")
@@ -265,30 +264,13 @@ def mjx_rollout_fn(spec: RolloutSpec, batch_edit: bool = False) -> Callable:
     batched = full_precision(jax.vmap(one, in_axes=(0, 0 if batch_edit else None)))
 
     def fn(params, edit):
-        warn_if_cpu_lapack_may_wedge(jax.tree.leaves(params)[0].shape[0], m_base.nv)
+        warn_if_batched_cholesky_may_wedge(  # the known issue above
+            jax.tree.leaves(params)[0].shape[0], m_base.nv, "MJX environments",
+            " (or use the native backend, faster on a CPU)")
         return batched(params, edit)
 
     spec._cache[key] = fn
     return fn
-
-
-def warn_if_cpu_lapack_may_wedge(batch: int, nv: int) -> None:
-    """Warn (at trace time) when ``batch`` MJX environments of ``nv`` dofs are being traced
-    for a CPU outside :func:`jaxmdrl.utils.unbatched_cpu_linalg`: the known issue above.
-    jaxlib splits a batched Cholesky over the thread pool once the batch holds about 2e5
-    FLOP (n^3 / 3 each; 44 or more of the hexapod's 24 x 24 matrices), and that is where it
-    wedged; below that it runs on one thread and cannot. A batch that an outer ``vmap`` of
-    the caller's adds is not seen here (the trace shows one member of it)."""
-    if jax.default_backend() != "cpu" or unbatched_cpu_linalg_active():
-        return
-    if batch * nv ** 3 / 3.0 < 2e5:
-        return
-    warnings.warn(
-        f"{batch} MJX environments traced for a CPU outside "
-        f"jaxmdrl.utils.unbatched_cpu_linalg(): jaxlib's batched LAPACK Cholesky can wedge "
-        f"XLA:CPU for good at this size; make the first call inside "
-        f"'with unbatched_cpu_linalg():' (or use the native backend, faster on a CPU)",
-        RuntimeWarning, stacklevel=3)
 
 
 def _mjx_summary(spec, params, edit, batch_edit):
