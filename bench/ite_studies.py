@@ -16,6 +16,10 @@ evaluations, batch 256) and runs ``jaxmdrl ite`` on all six single-leg removals,
 command's own JSON files to OUT (``ite_tally.py OUT/*_ite.json`` tabulates them). ``--sensitivity``
 instead prints, per pair, the share of valid episodes among 256 random gaits and how far a
 1 % longer tibia moves the 5-s distance of the 50 best (a measure of how chaotic the gaits are).
+``--torque-limit NM`` builds the map of a robot whose servos saturate at NM, as the real
+MX-28's do near 2.5 N m: each actuator's stiffness term is clamped by ``forcerange`` and kv
+becomes the joints' passive damping, so MJX and MuJoCo C still agree (64 random gaits at
+2.5 N m: a median 1.4e-7 m apart after 5 s; 2.2e-7 m with the XML).
 
 ``oracle``: is the oracle (the map's best gait on the damaged robot) luck? For each single-leg
 removal it replays the 30 best gaits of a map on the damaged robot with every tibia 1 % shorter
@@ -38,6 +42,7 @@ same oracle tables), writing its JSON to OUT.
 
     python bench/ite_studies.py servo --out DIR [--seed 0] [--evals 32768] 20:2 30:3
     python bench/ite_studies.py servo --sensitivity 10:1 20:2 30:3 50:5 100:5
+    python bench/ite_studies.py servo --out DIR --torque-limit 2.5 [--seed 1] 10:1
     python bench/ite_studies.py oracle [MAP.npz]
     python bench/ite_studies.py legs [MAP.npz]
     python bench/ite_studies.py forces [--max-torque 2.5] [MAP.npz]
@@ -98,17 +103,34 @@ from jaxmdrl.envs import hexapod  # noqa: E402
 SHIPPED_SERVO = '<position kp="10" kv="1.0"/>'
 
 
-def use_servo(kp: float, kv: float, folder: str) -> str:
+SHIPPED_JOINT = '<joint armature="0.003" damping="0.0"/>'
+
+
+def use_servo(kp: float, kv: float, folder: str, torque_limit: float | None = None) -> str:
     """Point the hexapod module at a copy of its XML with the servo gains (kp, kv). Call it
-    once per process, before anything loads the model (the models are cached)."""
+    once per process, before anything loads the model (the models are cached).
+
+    ``torque_limit`` [N m]: a servo that saturates like a DC motor, in both backends alike.
+    The actuator keeps only its stiffness term, clamped by ``forcerange`` (kp (target -
+    angle) within +-limit), and kv moves to the joints as passive damping (the back-EMF, on
+    top of the limit). A clamped actuator's own kv term would make MJX and MuJoCo C part
+    (hexapod.xml says why); as passive damping both integrate it implicitly."""
     with open(hexapod.XML_PATH) as f:
         text = f.read()
-    if SHIPPED_SERVO not in text:
-        raise SystemExit(f"ite_studies: {SHIPPED_SERVO!r} not found in hexapod.xml; "
-                         "update SHIPPED_SERVO to the XML's servo default")
-    path = os.path.join(folder, f"hexapod_kp{kp:g}_kv{kv:g}.xml")
+    for default in (SHIPPED_SERVO, SHIPPED_JOINT):
+        if default not in text:
+            raise SystemExit(f"ite_studies: {default!r} not found in hexapod.xml; "
+                             "update SHIPPED_SERVO / SHIPPED_JOINT to the XML's defaults")
+    if torque_limit is None:
+        name, servo = f"hexapod_kp{kp:g}_kv{kv:g}", f'<position kp="{kp:g}" kv="{kv:g}"/>'
+    else:
+        name = f"hexapod_kp{kp:g}_kv{kv:g}_limit{torque_limit:g}"
+        servo = (f'<position kp="{kp:g}" kv="0" '
+                 f'forcerange="{-torque_limit:g} {torque_limit:g}"/>')
+        text = text.replace(SHIPPED_JOINT, f'<joint armature="0.003" damping="{kv:g}"/>')
+    path = os.path.join(folder, name + ".xml")
     with open(path, "w") as f:
-        f.write(text.replace(SHIPPED_SERVO, f'<position kp="{kp:g}" kv="{kv:g}"/>'))
+        f.write(text.replace(SHIPPED_SERVO, servo))
     hexapod.XML_PATH = path
     return path
 
@@ -456,6 +478,9 @@ def main(argv=None) -> int:
     sv.add_argument("--seed", type=int, default=0)
     sv.add_argument("--evals", type=int, default=32768)
     sv.add_argument("--sensitivity", action="store_true")
+    sv.add_argument("--torque-limit", type=float, default=None, metavar="NM",
+                    help="servos that saturate at NM [N m] (forcerange on kp (target - "
+                         "angle), kv as passive joint damping)")
     orc = sub.add_parser("oracle", help="is the damaged robot's best gait luck?")
     orc.add_argument("map", nargs="?", default=os.path.join(
         os.path.dirname(hexapod.__file__), "..", "data", "hexapod_map.npz"))
@@ -509,6 +534,8 @@ def main(argv=None) -> int:
                         "each pair is KP:KV with two positive numbers, e.g. 20:2")
     if not a.sensitivity and not a.out:
         sv.error("--out DIR is needed (or --sensitivity)")
+    if a.torque_limit is not None and not a.torque_limit > 0:
+        sv.error(f"--torque-limit must be > 0 N m, got {a.torque_limit}")
     if len(pairs) > 1:   # one process per pair: the hexapod model is cached per process
         rest = [x for x in argv if x not in a.pairs]
         for p in a.pairs:
@@ -521,11 +548,12 @@ def main(argv=None) -> int:
     folder = a.out or tempfile.mkdtemp()
     os.makedirs(folder, exist_ok=True)
     (kp, kv), = pairs
-    use_servo(kp, kv, folder)
+    use_servo(kp, kv, folder, a.torque_limit)
     if a.sensitivity:
         print(sensitivity(kp, kv), flush=True)
         return 0
-    stem = os.path.join(folder, f"servo_kp{kp:g}_kv{kv:g}_s{a.seed}_{a.evals}")
+    limit = "" if a.torque_limit is None else f"_limit{a.torque_limit:g}"
+    stem = os.path.join(folder, f"servo_kp{kp:g}_kv{kv:g}{limit}_s{a.seed}_{a.evals}")
     if not os.path.exists(stem + "_map.npz"):
         rc = cli.main(["map-elites", "--task", "hexapod-duty", "--evals", str(a.evals),
                        "--batch", "256", "--seed", str(a.seed), "--backend", "native",
