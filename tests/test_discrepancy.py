@@ -167,6 +167,70 @@ def test_parse_effect_and_corrected_mjcf(cartpole):
     assert m2.numeric_data[m2.numeric_adr[num]] == pytest.approx(2.0)
 
 
+# A model that is not ours, written as users write them: unnamed bodies and actuators, a
+# ball joint (nq != nv), a hinge motor and a slide position servo.
+FOREIGN_ARM = """
+<mujoco>
+  <option timestep="0.005"/>
+  <worldbody>
+    <body pos="0 0 1">
+      <joint type="ball" damping="0.05"/>
+      <geom type="capsule" fromto="0 0 0 0.2 0 -0.2" size="0.03" mass="0.6"/>
+      <body pos="0.2 0 -0.2">
+        <joint name="elbow" type="hinge" axis="0 1 0" damping="0.02"/>
+        <geom type="capsule" fromto="0 0 0 0.25 0 0" size="0.025" mass="0.3"/>
+        <body pos="0.25 0 0">
+          <joint name="wrist" type="slide" axis="1 0 0" damping="0.5" range="-0.1 0.1"/>
+          <geom type="sphere" size="0.04" mass="0.2"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="elbow" gear="2" ctrlrange="-1 1"/>
+    <position joint="wrist" kp="40" kv="2" ctrlrange="-0.1 0.1"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def test_unnamed_targets_are_named_by_id_and_edit_the_right_element(tmp_path):
+    """Unnamed bodies, joints and actuators get the targets ``body<id>``, ``joint<id>``,
+    ``actuator<id>`` (``_unnamed`` appended where the model already uses that name), and an
+    edit by such a target, on a spec that was never compiled, lands on that element alone."""
+    path = tmp_path / "arm.xml"
+    path.write_text(FOREIGN_ARM)
+    m = mujoco.MjModel.from_xml_path(str(path))
+    targets = {c.target for c in dc.build_library(m).candidates}
+    assert targets == {"joint:elbow", "joint:wrist", "body:body1", "body:body2", "body:body3",
+                       "actuator:actuator0", "actuator:actuator1"}
+    spec = mujoco.MjSpec.from_file(str(path))
+    dc.apply_to_spec(spec, m, [("body_mass", "body:body2", 0.45),
+                               ("actuator_gain", "actuator:actuator1", 0.5)])
+    m2 = spec.compile()
+    np.testing.assert_allclose(m2.body_mass, [0.0, 0.6, 0.45, 0.2])
+    np.testing.assert_allclose(m2.actuator_gainprm[:, 0], [1.0, 20.0])
+    np.testing.assert_allclose(m2.actuator_biasprm[:, :3], [[0, 0, 0], [0, -20, -1]])
+    with pytest.raises(UsageError, match=r"actuator_gain:actuator:2: unknown target .*"
+                                         r"actuator:actuator0, actuator:actuator1"):
+        dc.apply_to_spec(mujoco.MjSpec.from_file(str(path)), m,
+                         [("actuator_gain", "actuator:2", 0.5)])
+    # an unnamed joint whose id-name another joint already holds
+    clash = """
+<mujoco><worldbody>
+  <body><joint type="hinge" axis="0 1 0"/><geom size="0.1" mass="1"/>
+    <body pos="0 0 -0.3"><joint name="joint0" type="hinge" axis="0 1 0"/><geom size="0.1" mass="1"/>
+    </body></body>
+</worldbody></mujoco>"""
+    mc = mujoco.MjModel.from_xml_string(clash)
+    assert {c.target for c in dc.build_library(mc).candidates if c.name == "viscous_damping"} \
+        == {"joint:joint0_unnamed", "joint:joint0"}
+    for target, damping in (("joint:joint0_unnamed", [0.7, 0.0]), ("joint:joint0", [0.0, 0.7])):
+        spec = mujoco.MjSpec.from_string(clash)
+        dc.apply_to_spec(spec, mc, [("viscous_damping", target, 0.7)])
+        np.testing.assert_allclose(spec.compile().dof_damping, damping)
+
+
 @pytest.mark.x64
 def test_gauss_newton_fit_matches_least_squares():
     """The optax Gauss-Newton fit on a linear residual r = X theta - y (a stand-in
@@ -417,6 +481,25 @@ def test_paired_improvement_matches_a_t_test_on_block_means():
     assert out["blocks"] == len(blocks)
     np.testing.assert_allclose([out["mean_mse_drop"], out["t"], out["p_value"]],
                                [np.mean(blocks), ref.statistic, ref.pvalue], rtol=1e-10)
+
+
+def test_a_model_that_is_not_ours_two_hidden_effects_on_unnamed_targets(tmp_path):
+    """The issue's 'any MuJoCo model': FOREIGN_ARM (unnamed bodies and actuators, a ball
+    joint, nq 6 != nv 5) with a heavier middle link and a weaker elbow motor, both unnamed.
+    Both are named with their id-targets, within 20 %, the held-out gap shrinks by 80 %, and
+    the corrected MJCF carries both edits on those elements (measured 2026-12-25, 2-core CPU,
+    full vocabulary: 0.599 / 0.601 for 0.6 / 0.6, gap 0.395 -> 0.037, 132 s)."""
+    path = tmp_path / "arm.xml"
+    path.write_text(FOREIGN_ARM)
+    m = mujoco.MjModel.from_xml_path(str(path))
+    effects = [("body_mass", "body:body2", 0.6), ("actuator_gain", "actuator:actuator0", 0.6)]
+    res, _, _ = _analyse(m, str(path), effects, N=10, T=120, seed=1)
+    _check_explained(res.report, effects)
+    m2 = mujoco.MjModel.from_xml_string(dc.corrected_mjcf(str(path), m, res.report["effects"]))
+    np.testing.assert_allclose(m2.body_mass, [0.0, 0.6, 0.6, 0.2], rtol=0.2)
+    np.testing.assert_allclose(m2.body_mass[[1, 3]], [0.6, 0.2])
+    np.testing.assert_allclose(m2.actuator_gainprm[:, 0], [0.6, 40.0], rtol=0.2)
+    assert m2.actuator_gainprm[1, 0] == 40.0
 
 
 def test_pendubot_hidden_effect_is_named():

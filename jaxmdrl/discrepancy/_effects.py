@@ -147,8 +147,18 @@ class Candidate:
 
 
 def _name(m: mujoco.MjModel, objtype, i: int, prefix: str) -> str:
+    """The object's name, or for an unnamed one ``PREFIX<id>`` (``actuator0``), made unique
+    if the model already has an object of that name."""
     n = mujoco.mj_id2name(m, objtype, i)
-    return n if n else f"{prefix}{i}"
+    if n:
+        return n
+    n = f"{prefix}{i}"
+    return n if mujoco.mj_name2id(m, objtype, n) < 0 else f"{n}_unnamed"
+
+
+def actuator_names(m: mujoco.MjModel) -> list[str]:
+    """One name per actuator, as the library's ``actuator:<name>`` targets spell them."""
+    return [_name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a, "actuator") for a in range(m.nu)]
 
 
 def dof_names(m: mujoco.MjModel) -> list[str]:
@@ -279,25 +289,28 @@ def build_library(m: mujoco.MjModel, ctrl_abs_max: np.ndarray | None = None,
 # write the corrected MJCF. The MJX edits in _sim.py mirror these one for one.
 # ---------------------------------------------------------------------------------
 
-def _spec_joint(spec: mujoco.MjSpec, name: str):
-    for j in spec.joints:
-        if j.name == name:
-            return j
-    raise UsageError(f"no joint named {name!r} in the model; joints: {[j.name for j in spec.joints]}")
+_SPEC_KIND = {"joint": ("joints", mujoco.mjtObj.mjOBJ_JOINT),
+              "body": ("bodies", mujoco.mjtObj.mjOBJ_BODY),
+              "actuator": ("actuators", mujoco.mjtObj.mjOBJ_ACTUATOR)}
 
 
-def _spec_body(spec, name):
-    for b in spec.bodies:
-        if b.name == name:
-            return b
-    raise UsageError(f"no body named {name!r} in the model")
-
-
-def _spec_actuator(spec, name):
-    for a in spec.actuators:
-        if a.name == name:
-            return a
-    raise UsageError(f"no actuator named {name!r} in the model")
+def _spec_element(spec: mujoco.MjSpec, m: mujoco.MjModel, kind: str, name: str, oid: int):
+    """The element of ``spec`` behind the library target ``kind:name`` (model id ``oid``): by
+    its name, or, for an unnamed one (``actuator0``), by its compiled id."""
+    attr, objtype = _SPEC_KIND[kind]
+    elements = list(getattr(spec, attr))
+    if mujoco.mj_id2name(m, objtype, oid):
+        for e in elements:
+            if e.name == name:
+                return e
+    else:
+        if any(e.id < 0 for e in elements):   # ids are assigned by a compilation
+            spec.compile()
+        for e in elements:
+            if e.id == oid and not e.name:
+                return e
+    raise UsageError(f"no {kind} {name!r} in the model; {kind}s: "
+                     f"{[_name(m, objtype, i, kind) for i in range(len(elements))][:20]}")
 
 
 @dataclasses.dataclass
@@ -327,6 +340,7 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
     written into the spec (deadzone always; delay unless ``native_delay``, in which case the
     actuator gets MuJoCo's own ``delay``/``nsample``)."""
     check_effects(m, effects)
+    lib = build_library(m)
     delay = np.zeros(m.nu)
     deadzone = np.zeros(m.nu)
     for name, target, value in effects:
@@ -335,8 +349,10 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
         check(kind == TARGET_KIND[name] and obj,
               f"effect {name} takes a target '{TARGET_KIND[name]}:<name>', got {target!r}")
         value = float(value)
+        oid = lib.find(name, target).obj
+        element = _spec_element(spec, m, kind, obj, oid)
         if kind == "joint":
-            j = _spec_joint(spec, obj)
+            j = element
             if name == "viscous_damping":
                 if np.ndim(j.damping):
                     dmp = np.array(j.damping, float)
@@ -351,8 +367,7 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
             elif name == "gravity_offset":
                 j.ref = float(j.ref) + value
         elif kind == "body":
-            b = _spec_body(spec, obj)
-            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, obj)
+            b, bid = element, oid
             factor = value / float(m.body_mass[bid])
             b.explicitinertial = True
             b.mass = value
@@ -364,8 +379,7 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
                 g.mass = 0.0
                 g.density = 0.0
         else:
-            a = _spec_actuator(spec, obj)
-            aid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, obj)
+            a, aid = element, oid
             if name == "actuator_gain":
                 gp = np.array(a.gainprm)
                 gp[0] *= value

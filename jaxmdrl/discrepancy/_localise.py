@@ -20,7 +20,7 @@ import math
 import mujoco
 import numpy as np
 
-from jaxmdrl.discrepancy._effects import dof_names
+from jaxmdrl.discrepancy._effects import actuator_names, dof_names
 
 
 def _pvalue_corr(r: float, n_eff: float) -> float:
@@ -63,8 +63,7 @@ def localise(m: mujoco.MjModel, meas, starts: np.ndarray, ar: np.ndarray, L: int
     out = {"dofs": {}, "statements": [], "n_samples": int(len(ar))}
     hinge = {int(m.jnt_dofadr[j]): int(m.jnt_qposadr[j]) for j in range(m.njnt)
              if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)}
-    act_names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"actuator{a}"
-                 for a in range(m.nu)]
+    act_names = actuator_names(m)
     for d in range(nv):
         y = ar[:, d]
         share = float(np.sum(y ** 2)) / max(total, 1e-300)

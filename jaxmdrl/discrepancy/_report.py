@@ -30,8 +30,9 @@ def corrected_mjcf(model_path: str, m: mujoco.MjModel, effects: list[dict]) -> s
     eff = [(e["name"], e["target"], e["value"]) for e in effects]
     edits = _effects.apply_to_spec(spec, m, eff, native_delay=True)
     notes = []
+    names = _effects.actuator_names(m)
     for a in np.nonzero(edits.deadzone)[0]:
-        an = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, int(a)) or f"actuator{a}"
+        an = names[a]
         num = spec.add_numeric()
         num.name = f"jaxmdrl:actuator_deadzone:{an}"
         num.data = [float(edits.deadzone[a])]
