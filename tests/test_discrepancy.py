@@ -231,6 +231,54 @@ def test_unnamed_targets_are_named_by_id_and_edit_the_right_element(tmp_path):
         np.testing.assert_allclose(spec.compile().dof_damping, damping)
 
 
+# the cart-pole with a first-order filter (0.1 s) between the command and the force
+FILTERED_CARTPOLE = open(CARTPOLE).read().replace(
+    '<motor name="force" joint="slider" gear="1" ctrlrange="-10 10" ctrllimited="true"/>',
+    '<general name="force" joint="slider" gear="1" ctrlrange="-10 10" ctrllimited="true" '
+    'dyntype="filter" dynprm="0.1"/>')
+
+
+def test_activations_are_reconstructed_exactly_from_the_commands():
+    """A replay starts from the actuator activations too, and data rarely hold them:
+    validate() integrates them from the commands with MuJoCo, from zero at each trajectory's
+    start, and they equal those of a full native simulation at every sample; a given
+    ``act`` is checked; user-defined dynamics are refused in one line."""
+    assert "dyntype" in FILTERED_CARTPOLE
+    m = mujoco.MjModel.from_xml_string(FILTERED_CARTPOLE)
+    rng = np.random.default_rng(0)
+    N, T, n_sub = 3, 40, 2
+    ctrl = rng.uniform(-10, 10, (N, T, 1))
+    d = mujoco.MjData(m)
+    act, qpos, qvel = np.zeros((N, T, 1)), np.zeros((N, T, 2)), np.zeros((N, T, 2))
+    for n in range(N):
+        mujoco.mj_resetData(m, d)
+        d.qpos[1] = rng.uniform(-np.pi, np.pi)
+        for t in range(T):
+            act[n, t], qpos[n, t], qvel[n, t] = d.act, d.qpos, d.qvel
+            for _ in range(n_sub):
+                d.ctrl[:] = ctrl[n, t]
+                mujoco.mj_step(m, d)
+    data = {"qpos": qpos, "qvel": qvel, "ctrl": ctrl, "dt": n_sub * m.opt.timestep}
+    meas = dc.validate(data, m)
+    assert np.abs(act).max() > 1.0
+    np.testing.assert_allclose(meas.act, act, rtol=0, atol=1e-12)
+    # a first-order filter under the model's RK4: act - u shrinks by the RK4 stability
+    # polynomial R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24 at z = -h / tau each timestep
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    z = -m.opt.timestep / 0.1
+    a, u = 0.0, ctrl[0, 0, 0]
+    for _ in range(n_sub):
+        a = u + (a - u) * (1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24)
+    assert meas.act[0, 1, 0] == pytest.approx(a, rel=1e-12)
+    with pytest.raises(UsageError, match=r"act has shape \(3, 40, 2\); expected \[3, 40, 1\]"):
+        dc.validate(dict(data, act=np.zeros((N, T, 2))), m)
+    user = mujoco.MjModel.from_xml_string(FILTERED_CARTPOLE.replace('dyntype="filter"',
+                                                                    'dyntype="user"'))
+    with pytest.raises(UsageError, match=r"user-defined activation dynamics.*act \[N, T, 1\]"):
+        dc.validate(data, user)
+    np.testing.assert_array_equal(dc.validate(dict(data, act=act + 1), user).act, act + 1)
+
+
 @pytest.mark.x64
 def test_gauss_newton_fit_matches_least_squares():
     """The optax Gauss-Newton fit on a linear residual r = X theta - y (a stand-in
@@ -500,6 +548,22 @@ def test_a_model_that_is_not_ours_two_hidden_effects_on_unnamed_targets(tmp_path
     np.testing.assert_allclose(m2.body_mass[[1, 3]], [0.6, 0.2])
     np.testing.assert_allclose(m2.actuator_gainprm[:, 0], [0.6, 40.0], rtol=0.2)
     assert m2.actuator_gainprm[1, 0] == 40.0
+
+
+@pytest.mark.parametrize("effects", [[], [("control_delay", "actuator:force", 0.04)]])
+def test_a_filtered_actuator_starts_each_replay_from_its_activation(effects):
+    """With a 0.1 s filter in the actuator, replays that started from zero activation
+    found a 1.66x gain and a 0.048 s delay in clean data (12 x 100 samples, 2026-12-25).
+    Started from the reconstructed activation, run up to each start through the
+    candidate's command path over 3 time constants: clean data give no_discrepancy and a
+    hidden 0.04 s delay is named alone (measured: 0.0400 s, gap 0.046 -> 0.0069)."""
+    m = mujoco.MjModel.from_xml_string(FILTERED_CARTPOLE)
+    res, _, _ = _analyse(m, "filtered-cartpole", effects, N=12, T=100, seed=3,
+                         xml=FILTERED_CARTPOLE)
+    if effects:
+        _check_explained(res.report, effects)
+    else:
+        assert res.report["verdict"] == "no_discrepancy", res.report["rounds"]
 
 
 def test_pendubot_hidden_effect_is_named():

@@ -25,7 +25,9 @@ OUTPUTS = {"out": "dir", "json": "file"}
 def add_arguments(p) -> None:
     p.add_argument("--model", required=True, help="MJCF file of the simulator")
     p.add_argument("--data", default=None,
-                   help=".npz with qpos [N,T,nq], qvel [N,T,nv], ctrl [N,T,nu], dt")
+                   help=".npz with qpos [N,T,nq], qvel [N,T,nv], ctrl [N,T,nu], dt; optional "
+                        "sensordata, qpos0, and act [N,T,na] (stateful actuators' "
+                        "activations; reconstructed from ctrl when absent)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--synthesize", action="append", default=[], metavar="EFFECT:TARGET=VALUE",
                    help="generate data with this hidden effect (repeatable), e.g. "

@@ -20,10 +20,12 @@ localisation statistics (:func:`localise`), the native-MuJoCo synthesiser
 (:func:`synthesize`, its sensor model :func:`add_sensor_noise`) and the noise floor of the
 held-out gap (:func:`noise_floor`, a parametric bootstrap, with the paired held-out test
 :func:`paired_improvement`; used when ``DiscrepancyConfig.sensor_noise`` is stated). See
-``_workflow.py`` for the method.
+``_workflow.py`` for the method, ``_data.py`` for the data format (actuator
+activations of stateful actuators are reconstructed from the commands when the data lack
+them: :func:`activations`).
 """
 
-from jaxmdrl.discrepancy._data import Measured, split, validate
+from jaxmdrl.discrepancy._data import Measured, activation_history, activations, split, validate
 from jaxmdrl.discrepancy._data import load as load_measured
 from jaxmdrl.discrepancy._effects import (
     EFFECT_NAMES,
@@ -52,7 +54,7 @@ from jaxmdrl.discrepancy._synth import add_sensor_noise, excitation, synthesize
 from jaxmdrl.discrepancy._workflow import DiscrepancyConfig, DiscrepancyResult, analyse
 
 __all__ = [
-    "Measured", "validate", "load_measured", "split",
+    "Measured", "validate", "load_measured", "split", "activations", "activation_history",
     "EFFECT_NAMES", "Candidate", "Library", "build_library", "apply_to_spec", "check_effects",
     "dof_names",
     "parse_effect",

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmdrl import gp
+from jaxmdrl.discrepancy import _data
 
 
 def _inputs(meas, n_i, t_i, qpos, qvel):
@@ -79,6 +80,9 @@ def gp_residual(res_extras: dict, meas, theta: np.ndarray, max_points: int = 200
             seg = dict(dev)
             seg["qpos0"] = jnp.asarray(qp, dev["qpos0"].dtype)
             seg["qvel0"] = jnp.asarray(qv, dev["qvel0"].dtype)
+            seg["act0"] = jnp.asarray(_data._act(meas)[n_i, np.maximum(tk - L, 0)],
+                                      dev["act0"].dtype)
+            seg["warm"] = jnp.asarray(np.minimum(tk, L), dev["warm"].dtype)
             seg["uwin"] = jnp.asarray(meas.ctrl[n_i[:, None], win], dev["uwin"].dtype)
             p_qp, p_qv, _ = sim.predict(theta, seg)
             x = _inputs(meas, n_i, tk, qp, qv)

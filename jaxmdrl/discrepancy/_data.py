@@ -3,8 +3,16 @@ split, and cutting trajectories into fixed-size chunks of replay segments.
 
 File format (../shared/CONTRACTS.md): ``qpos [N,T,nq]``, ``qvel [N,T,nv]``,
 ``ctrl [N,T,nu]``, ``dt`` (s, a positive multiple of the model timestep); optional
-``sensordata [N,T,nsensordata]`` and ``qpos0`` (``[nq]`` or ``[N,nq]``).
+``sensordata [N,T,nsensordata]`` and ``qpos0`` (``[nq]`` or ``[N,nq]``), and for models
+with stateful actuators (``na > 0``: filters, integrators, muscles) ``act [N,T,na]``.
 ``qpos[n,t]``, ``qvel[n,t]`` are the state at ``t dt``; ``ctrl[n,t]`` is held until t+1.
+
+Actuator activations are part of the state a replay starts from, and robots rarely measure
+them. Without ``act`` they are reconstructed from the commands (:func:`activations`):
+MuJoCo's built-in activation dynamics depend on the command and the activation alone, so
+integrating them from zero (MuJoCo's reset state) at each trajectory's first sample gives
+the activation at every sample exactly, for the nominal command path (a hidden control
+delay or dead zone acts on the command before the activation, which this leaves out).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ class Measured:
     n_sub: int
     sensordata: np.ndarray | None = None
     qpos0: np.ndarray | None = None
+    act: np.ndarray | None = None   # [N, T, na]: actuator activations (given or reconstructed)
 
     @property
     def N(self) -> int:
@@ -105,7 +114,64 @@ def validate(arrays: dict, m: mujoco.MjModel, min_T: int = 3, source: str = "dat
         bad = _first_bad(q0)
         if bad is not None:
             raise UsageError(f"{source}: qpos0 is {bad[1]} at index {bad[0]}")
-    return Measured(out["qpos"], out["qvel"], out["ctrl"], dt, n_sub, sens, q0)
+    if "act" in arrays:
+        act = np.asarray(arrays["act"], np.float64)
+        check(act.shape == (N, T, m.na),
+              f"{source}: act has shape {act.shape}; expected [{N}, {T}, {m.na}] (the model's "
+              f"na, its actuator activations)")
+        bad = _first_bad(act)
+        if bad is not None:
+            (n, t, i), v = bad
+            raise UsageError(f"{source}: act is {v} in trajectory {n} at time index {t}, "
+                             f"column {i}")
+    else:
+        act = activations(m, out["ctrl"], n_sub, source)
+    return Measured(out["qpos"], out["qvel"], out["ctrl"], dt, n_sub, sens, q0, act)
+
+
+def activation_history(m: mujoco.MjModel, dt: float, time_constants: float = 3.0,
+                       cap: int = 50) -> int:
+    """Samples of command history over which a replay runs the activations up to a
+    segment's start: ``time_constants`` x the slowest activation time constant (filters:
+    dynprm[0]; muscles: the deactivation time dynprm[1]), at most ``cap``; 0 without any."""
+    tau = 0.0
+    for a in range(m.nu):
+        dyn = int(m.actuator_dyntype[a])
+        if dyn in (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT)):
+            tau = max(tau, float(m.actuator_dynprm[a, 0]))
+        elif dyn == int(mujoco.mjtDyn.mjDYN_MUSCLE):
+            tau = max(tau, float(m.actuator_dynprm[a, 1]))
+    return int(min(cap, np.ceil(time_constants * tau / dt)))
+
+
+def activations(m: mujoco.MjModel, ctrl: np.ndarray, n_sub: int,
+                source: str = "data") -> np.ndarray:
+    """Actuator activations ``[N, T, na]`` at each sample of ``ctrl [N, T, nu]`` (held for
+    ``n_sub`` timesteps a sample), integrated by MuJoCo itself from zero at each trajectory's
+    first sample. MuJoCo's built-in activation dynamics (filter, filterexact, integrator,
+    muscle) read only the command and the activation, so the physics of these steps, run
+    from the model's reset state, does not enter; a user-defined one is refused."""
+    N, T = ctrl.shape[:2]
+    out = np.zeros((N, T, m.na))
+    if m.na == 0:
+        return out
+    user = [a for a in range(m.nu)
+            if int(m.actuator_dyntype[a]) == int(mujoco.mjtDyn.mjDYN_USER)]
+    if user:
+        raise UsageError(f"{source}: actuator {user[0]} has user-defined activation dynamics, "
+                         f"which cannot be reconstructed from the commands; add the "
+                         f"activations as act [N, T, {m.na}] to the data")
+    d = mujoco.MjData(m)
+    for n in range(N):
+        mujoco.mj_resetData(m, d)
+        for t in range(T):
+            out[n, t] = d.act
+            for _ in range(n_sub):
+                d.qpos[:] = m.qpos0
+                d.qvel[:] = 0.0
+                d.ctrl[:] = ctrl[n, t]
+                mujoco.mj_step(m, d)
+    return out
 
 
 def load(path: str, m: mujoco.MjModel) -> Measured:
@@ -164,6 +230,8 @@ def chunks_of(meas: Measured, items: list, H: int, L: int, S: int, w: np.ndarray
         chunk = {
             "qpos0": meas.qpos[n_i, t_i],
             "qvel0": meas.qvel[n_i, t_i],
+            "act0": _act(meas)[n_i, np.maximum(t_i - L, 0)],
+            "warm": np.minimum(t_i, L),
             "uwin": meas.ctrl[n_i[:, None], win],
             "qpos_tgt": meas.qpos[n_i[:, None], tgt],
             "qvel_tgt": meas.qvel[n_i[:, None], tgt],
@@ -176,6 +244,11 @@ def chunks_of(meas: Measured, items: list, H: int, L: int, S: int, w: np.ndarray
         chunk["_t"] = t_i
         chunks.append(chunk)
     return chunks
+
+
+def _act(meas: Measured) -> np.ndarray:
+    """The activations of ``meas`` (``[N, T, 0]`` for a model without)."""
+    return meas.act if meas.act is not None else np.zeros(meas.qpos.shape[:2] + (0,))
 
 
 def device_chunk(chunk: dict) -> dict:

@@ -62,8 +62,12 @@ class NoiseFloor:
         return float(np.sqrt(max(mse_measured - float(np.mean(self.mse)), 0.0)))
 
 
-def _as_measured(meas: _data.Measured, qpos, qvel, ctrl) -> _data.Measured:
-    return dataclasses.replace(meas, qpos=qpos, qvel=qvel, ctrl=ctrl, sensordata=None, qpos0=None)
+def _as_measured(meas: _data.Measured, qpos, qvel, rows) -> _data.Measured:
+    """Trajectories ``qpos``, ``qvel`` driven by the commands (and activations) of the
+    measured trajectories ``rows``."""
+    act = None if meas.act is None else meas.act[rows]
+    return dataclasses.replace(meas, qpos=qpos, qvel=qvel, ctrl=meas.ctrl[rows], act=act,
+                               sensordata=None, qpos0=None)
 
 
 def noise_floor(sim, theta: np.ndarray, meas: _data.Measured, held: np.ndarray, w: np.ndarray,
@@ -83,13 +87,12 @@ def noise_floor(sim, theta: np.ndarray, meas: _data.Measured, held: np.ndarray, 
     B, T = int(replicates), meas.T
     rows = np.tile(np.asarray(held), B)                        # [R] measured trajectory per row
     R = len(rows)
-    ctrl = meas.ctrl[rows]
     q0, v0 = add_sensor_noise(rng, m, meas.qpos[rows, 0], meas.qvel[rows, 0], sq, sv)
     qpos = np.repeat(q0[:, None], T, 1)
     qvel = np.repeat(v0[:, None], T, 1)
     # 1. chained replay over each whole trajectory
     for t0 in range(0, T - 1, H):
-        fake = _as_measured(meas, qpos, qvel, ctrl)
+        fake = _as_measured(meas, qpos, qvel, rows)
         items = [(r, t0) for r in range(R)]
         for ch in _data.chunks_of(fake, items, H, L, S, w, eps):
             qp, qv, _ = sim.predict(theta, _data.device_chunk(ch))
@@ -104,7 +107,7 @@ def noise_floor(sim, theta: np.ndarray, meas: _data.Measured, held: np.ndarray, 
     qpos[~finite], qvel[~finite] = meas.qpos[rows[~finite]], meas.qvel[rows[~finite]]
     # 2. the sensor
     nq_, nv_ = add_sensor_noise(rng, m, qpos, qvel, sq, sv)
-    boot = _as_measured(meas, nq_, nv_, ctrl)
+    boot = _as_measured(meas, nq_, nv_, rows)
     # 3. the held-out gap, segment for segment as on the measured data
     Nh = len(held)
     mse = np.full(B, np.nan)

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +132,8 @@ class Simulator:
     """MJX replay of segments with the effect parameters ``theta`` traced (see module doc).
 
     A segment chunk ``seg`` is a dict of arrays: ``qpos0 [S,nq]``, ``qvel0 [S,nv]``,
+    ``act0 [S,na]`` (the actuator activations ``warm [S]`` samples before the start; the
+    replay runs them up to the start through the candidate's command path),
     ``uwin [S,L+H,nu]`` (controls from L samples before the start), ``qpos_tgt [S,H,nq]``,
     ``qvel_tgt [S,H,nv]``, ``mask [S]``, and two traced settings: ``eps [nv]``, the velocity
     scale (m/s or rad/s) of the smooth dry friction ``-F tanh(qvel / eps)``, and
@@ -219,15 +220,17 @@ class Simulator:
 
         tk = (jnp.arange(L + H + 1) - L) * dtf  # knots of the control integral
 
+        has_act = m.na > 0
+
         @full_precision  # the whole replay: no TensorFloat-32 physics on GPUs
-        def one(theta, mm, delay, dz, sat, fric, eps, qpos0, qvel0, uwin):
+        def one(theta, mm, delay, dz, sat, fric, eps, qpos0, qvel0, act0, warm, uwin):
             # U(t) = integral of the zero-order-hold command from t_0 = -L dt
             U = jnp.concatenate([jnp.zeros((1, nu)), jnp.cumsum(uwin * dtf, axis=0)], axis=0)
 
             def interp(t):  # t [nu]
                 return jax.vmap(lambda ti, Ua: jnp.interp(ti, tk, Ua), in_axes=(0, 1))(t, U)
 
-            d = mjx.make_data(mm).replace(qpos=qpos0, qvel=qvel0)
+            d = mjx.make_data(mm).replace(qpos=qpos0, qvel=qvel0, act=act0)
 
             def substep(d, tau):
                 lo = tau - delay
@@ -254,14 +257,28 @@ class Simulator:
                 d, _ = jax.lax.scan(substep, d, taus)
                 return d, (d.qpos, d.qvel)
 
+            if has_act:
+                # act0 is the nominal activation ``warm`` samples before the start: run the
+                # activation alone (the physics restarted from the start state each step)
+                # through THIS candidate's command path up to the start, so that a delay or a
+                # dead zone also shapes the activation the segment starts with
+                def activate(act, tau):
+                    d1, _ = substep(d.replace(act=act), tau)
+                    return jnp.where(tau >= -warm * dtf - 0.5 * h, d1.act, act), None
+
+                taus = (jnp.arange(L * n_sub) - L * n_sub) * h
+                act, _ = jax.lax.scan(activate, act0, taus)
+                d = d.replace(act=act)
+
             _, (qp, qv) = jax.lax.scan(sample, d, jnp.arange(H))
             return qp, qv
 
         def predict(theta, seg):
             mm = edit(theta)
             delay, dz, sat, fric = ctrl_params(theta)
-            qp, qv = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, 0, 0))(
-                theta, mm, delay, dz, sat, fric, seg["eps"], seg["qpos0"], seg["qvel0"], seg["uwin"])
+            qp, qv = jax.vmap(one, in_axes=(None,) * 7 + (0,) * 5)(
+                theta, mm, delay, dz, sat, fric, seg["eps"], seg["qpos0"], seg["qvel0"],
+                seg["act0"], seg["warm"], seg["uwin"])
             dq = diff(qp, seg["qpos_tgt"])
             r = jnp.concatenate([dq, qv - seg["qvel_tgt"]], axis=-1) * seg["w"]
             r = r * seg["mask"][:, None, None]
@@ -296,17 +313,11 @@ class Simulator:
 
 
 def model_key(m: mujoco.MjModel) -> str:
-    """A hash of the compiled model (for caching simulators)."""
-    hsh = hashlib.sha1()
-    for name in ("body_mass", "body_inertia", "dof_damping", "dof_armature", "jnt_type",
-                 "actuator_gainprm", "actuator_biasprm", "actuator_biastype", "qpos0",
-                 "body_pos", "body_quat", "geom_size", "opt.timestep"):
-        obj: Any = m
-        for part in name.split("."):
-            obj = getattr(obj, part)
-        hsh.update(np.asarray(obj).tobytes())
-    hsh.update(str((m.nq, m.nv, m.nu, m.nbody, m.ngeom, m.njnt)).encode())
-    return hsh.hexdigest()
+    """A hash of the whole compiled model (its MJB bytes), for caching simulators: two
+    models that differ in any field, an actuator's dynamics included, get two."""
+    buf = np.empty(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return hashlib.sha1(buf.tobytes()).hexdigest()
 
 
 _CACHE: dict = {}

@@ -86,7 +86,8 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
     a multiple of the timestep (default: 2 timesteps). Initial states: ``qpos_init
     [N,nq]``/``qvel_init [N,nv]`` or random (hinges uniform in [-pi, pi), slides and free
     joints at the model's qpos0, velocities ~ N(0, 0.5^2)); ``settle_s`` seconds of zero
-    command are run first (for robots standing on a floor). Returns the ``.npz`` dict
+    command are run first (for robots standing on a floor; actuator activations then
+    restart from zero, as :func:`._data.activations` assumes). Returns the ``.npz`` dict
     (``qpos, qvel, ctrl, dt``) plus ``clean_qpos``, ``clean_qvel`` (noise-free).
     """
     rng = np.random.default_rng(seed)
@@ -122,6 +123,7 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
             d.ctrl[:] = ctrl[n, 0] if m.actuator_biastype.any() else 0.0
             for _ in range(int(settle_s / h)):
                 mujoco.mj_step(m, d)
+            d.act[:] = 0.0  # activations start from zero at the first sample (_data doc)
         # command per physics step, delayed and dead-zoned
         u_steps = np.repeat(ctrl[n], n_sub, axis=0)  # [T n_sub, nu]
         for k in range(T):

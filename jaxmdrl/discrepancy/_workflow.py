@@ -196,7 +196,10 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     ctrl_max = np.abs(meas.ctrl).max(axis=(0, 1)) if m.nu else np.zeros(0)
     lib = _effects.build_library(m, ctrl_abs_max=ctrl_max)
     S = cfg0.S or (128 if m.nv <= 8 else 32)
-    simcfg = _sim.SimConfig(n_sub=meas.n_sub, H=H, L=cfg0.L, S=S)
+    # the replay's control history: cfg0.L samples bound the delay; models with activation
+    # dynamics get more, to run their activations up to each segment's start (_data doc)
+    L = max(cfg0.L, _data.activation_history(m, meas.dt))
+    simcfg = _sim.SimConfig(n_sub=meas.n_sub, H=H, L=L, S=S)
     say("compiling the MJX replay (once per model)")
     sim = _sim.get_simulator(m, lib, simcfg, meas.dt)
     # delays are bounded by the control history in the window
@@ -209,7 +212,7 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     train, held = _data.split(meas.N, cfg0.held_fraction, cfg0.seed)
     w, eps = _data.channel_scales(meas, H)
     mk = lambda tr, mx: [(c, _data.device_chunk(c)) for c in  # noqa: E731
-                         _data.segments(meas, tr, H, cfg0.L, S, mx, w, eps)]
+                         _data.segments(meas, tr, H, L, S, mx, w, eps)]
     tr_chunks = mk(train, cfg0.max_train_segments)
     he_chunks = mk(held, cfg0.max_held_segments)
     theta0 = lib.theta0.copy()
