@@ -55,6 +55,19 @@ def _first_bad(a: np.ndarray):
     return idx, a[idx]
 
 
+def _optional_series(arrays: dict, key: str, shape: tuple, what: str, source: str) -> np.ndarray:
+    """``arrays[key]`` as float64 of ``shape`` [N, T, n], finite, or one line saying why not."""
+    a = np.asarray(arrays[key], np.float64)
+    check(a.shape == shape, f"{source}: {key} has shape {a.shape}; expected "
+                            f"[{', '.join(map(str, shape))}] ({what})")
+    bad = _first_bad(a)
+    if bad is not None:
+        (n, t, i), v = bad
+        raise UsageError(f"{source}: {key} is {v} in trajectory {n} at time index {t}, "
+                         f"column {i}")
+    return a
+
+
 def validate(arrays: dict, m: mujoco.MjModel, min_T: int = 3, source: str = "data") -> Measured:
     """Check ``arrays`` against model ``m``; raise :class:`UsageError` with a one-line
     message naming the array, the trajectory and the index of the first problem."""
@@ -96,16 +109,8 @@ def validate(arrays: dict, m: mujoco.MjModel, min_T: int = 3, source: str = "dat
           f"(ratio {ratio:.6g}); resample the data or change <option timestep>")
     sens = None
     if "sensordata" in arrays:
-        s = np.asarray(arrays["sensordata"], np.float64)
-        check(s.ndim == 3 and s.shape[:2] == (N, T) and s.shape[2] == m.nsensordata,
-              f"{source}: sensordata has shape {s.shape}; expected [{N}, {T}, {m.nsensordata}] "
-              f"(the model's nsensordata)")
-        bad = _first_bad(s)
-        if bad is not None:
-            (n, t, i), v = bad
-            raise UsageError(f"{source}: sensordata is {v} in trajectory {n} at time index {t}, "
-                             f"column {i}")
-        sens = s
+        sens = _optional_series(arrays, "sensordata", (N, T, m.nsensordata),
+                                "the model's nsensordata", source)
     q0 = None
     if "qpos0" in arrays:
         q0 = np.asarray(arrays["qpos0"], np.float64)
@@ -115,15 +120,8 @@ def validate(arrays: dict, m: mujoco.MjModel, min_T: int = 3, source: str = "dat
         if bad is not None:
             raise UsageError(f"{source}: qpos0 is {bad[1]} at index {bad[0]}")
     if "act" in arrays:
-        act = np.asarray(arrays["act"], np.float64)
-        check(act.shape == (N, T, m.na),
-              f"{source}: act has shape {act.shape}; expected [{N}, {T}, {m.na}] (the model's "
-              f"na, its actuator activations)")
-        bad = _first_bad(act)
-        if bad is not None:
-            (n, t, i), v = bad
-            raise UsageError(f"{source}: act is {v} in trajectory {n} at time index {t}, "
-                             f"column {i}")
+        act = _optional_series(arrays, "act", (N, T, m.na),
+                               "the model's na, its actuator activations", source)
     else:
         act = activations(m, out["ctrl"], n_sub, source)
     return Measured(out["qpos"], out["qvel"], out["ctrl"], dt, n_sub, sens, q0, act)
