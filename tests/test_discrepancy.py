@@ -117,6 +117,31 @@ def test_cli_refuses_bad_file_with_one_line(tmp_path, capsys):
         assert code == 2 and len(err) == 1 and says in err[0], (bad, err)
 
 
+def test_a_model_mjx_cannot_replay_is_refused_in_one_line(tmp_path, capsys):
+    """MuJoCo's own test model has a height field under an ellipsoid, a collision MJX does
+    not implement: one line and exit 2 instead of MJX's traceback, after the synthesised
+    data are saved."""
+    xml = tmp_path / "hfield.xml"
+    xml.write_text("""
+<mujoco>
+  <asset><hfield name="h" nrow="3" ncol="3" size=".2 .2 .03 .03" elevation="1 0 1 0 1 0 1 0 1"/></asset>
+  <worldbody>
+    <geom type="hfield" hfield="h"/>
+    <body pos="0 0 0.3"><joint name="slide" type="slide" axis="0 0 1"/>
+      <geom type="ellipsoid" size="0.05 0.04 0.03" mass="0.1"/></body>
+  </worldbody>
+  <actuator><motor name="push" joint="slide" ctrlrange="-1 1"/></actuator>
+</mujoco>""")
+    out = tmp_path / "o"
+    code = cli_main(["discrepancy", "--model", str(xml), "--synthesize",
+                     "viscous_damping:joint:slide=0.5", "--trajectories", "2", "--steps", "6",
+                     "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert "MJX cannot replay this model" in err[0] and "HFIELD" in err[0], err
+    assert (out / "synthetic.npz").exists()
+
+
 def test_cache_setting_of_the_command_line_holds_for_the_discrepancy_command(tmp_path,
                                                                             monkeypatch):
     """``JAXMDRL_CACHE_DIR`` decides the compilation cache of every command: ``off`` leaves

@@ -51,7 +51,7 @@ import mujoco
 import numpy as np
 
 from jaxmdrl.discrepancy._effects import Library
-from jaxmdrl.utils import full_precision, quiet_import_mjx, unbatched_cpu_linalg
+from jaxmdrl.utils import UsageError, full_precision, quiet_import_mjx, unbatched_cpu_linalg
 
 
 _FRICTION = "stick"
@@ -148,7 +148,11 @@ class Simulator:
         self.dt = float(dt)
         mp = prepare_model(m)
         self.mp = mp
-        mx = mjx.put_model(mp)
+        try:
+            mx = mjx.put_model(mp)
+        except NotImplementedError as e:   # a feature of the user's model that MJX lacks
+            raise UsageError(f"MJX cannot replay this model: {e} (the workflow replays in "
+                             f"MJX; remove or replace that feature)") from None
         self.mx = mx
         nv, nu = m.nv, m.nu
         h = float(m.opt.timestep)
