@@ -11,8 +11,10 @@ Actuator activations are part of the state a replay starts from, and robots rare
 them. Without ``act`` they are reconstructed from the commands (:func:`activations`):
 MuJoCo's built-in activation dynamics depend on the command and the activation alone, so
 integrating them from zero (MuJoCo's reset state) at each trajectory's first sample gives
-the activation at every sample exactly, for the nominal command path (a hidden control
-delay or dead zone acts on the command before the activation, which this leaves out).
+the activation at every sample exactly, for the nominal command path. A candidate delay or
+dead zone acts on the command before the activation, so the replay starts from the value
+:func:`activation_history` samples back and runs it up to the segment's start through the
+candidate's own command path (:class:`._sim.Simulator`).
 """
 
 from __future__ import annotations
