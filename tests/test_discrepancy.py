@@ -9,6 +9,7 @@ effect x model matrix runs in bench/discrepancy.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -38,12 +39,12 @@ def cartpole():
     return mujoco.MjModel.from_xml_path(CARTPOLE)
 
 
-def _analyse(m, path, effects, N=14, T=160, dt=0.02, seed=0, xml=None):
-    key = (path, tuple(effects), N, T, dt, seed, xml)
+def _analyse(m, path, effects, N=14, T=160, dt=0.02, seed=0, xml=None, cfg=CFG):
+    key = (path, tuple(effects), N, T, dt, seed, xml, cfg)
     if key not in _CACHE:
         data = dc.synthesize(xml or path, effects, N=N, T=T, dt=dt, seed=seed)
         meas = dc.validate(data, m)
-        _CACHE[key] = (dc.analyse(m, meas, CFG), meas, data)
+        _CACHE[key] = (dc.analyse(m, meas, cfg), meas, data)
     return _CACHE[key]
 
 
@@ -561,12 +562,15 @@ def test_a_model_that_is_not_ours_two_hidden_effects_on_unnamed_targets(tmp_path
     joint, nq 6 != nv 5) with a heavier middle link and a weaker elbow motor, both unnamed.
     Both are named with their id-targets, within 20 %, the held-out gap shrinks by 80 %, and
     the corrected MJCF carries both edits on those elements (measured 2026-12-25, 2-core CPU,
-    full vocabulary: 0.599 / 0.601 for 0.6 / 0.6, gap 0.395 -> 0.037, 132 s)."""
+    full vocabulary, half the usual segments: 0.598 / 0.594 for 0.6 / 0.6, gap 0.373 ->
+    0.036, 79 s with the compile)."""
     path = tmp_path / "arm.xml"
     path.write_text(FOREIGN_ARM)
     m = mujoco.MjModel.from_xml_path(str(path))
     effects = [("body_mass", "body:body2", 0.6), ("actuator_gain", "actuator:actuator0", 0.6)]
-    res, _, _ = _analyse(m, str(path), effects, N=10, T=120, seed=1)
+    res, _, _ = _analyse(m, str(path), effects, N=10, T=120, seed=1,
+                         cfg=dataclasses.replace(CFG, max_train_segments=128,
+                                                 max_held_segments=64))
     _check_explained(res.report, effects)
     m2 = mujoco.MjModel.from_xml_string(dc.corrected_mjcf(str(path), m, res.report["effects"]))
     np.testing.assert_allclose(m2.body_mass, [0.0, 0.6, 0.6, 0.2], rtol=0.2)
