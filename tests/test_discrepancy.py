@@ -258,7 +258,9 @@ def test_unnamed_targets_are_named_by_id_and_edit_the_right_element(tmp_path):
 
 
 # the cart-pole with a first-order filter (0.1 s) between the command and the force
-FILTERED_CARTPOLE = open(CARTPOLE).read().replace(
+with open(CARTPOLE) as _f:
+    _CARTPOLE_XML = _f.read()
+FILTERED_CARTPOLE = _CARTPOLE_XML.replace(
     '<motor name="force" joint="slider" gear="1" ctrlrange="-10 10" ctrllimited="true"/>',
     '<general name="force" joint="slider" gear="1" ctrlrange="-10 10" ctrllimited="true" '
     'dyntype="filter" dynprm="0.1"/>')

@@ -80,9 +80,8 @@ def gp_residual(res_extras: dict, meas, theta: np.ndarray, max_points: int = 200
             seg = dict(dev)
             seg["qpos0"] = jnp.asarray(qp, dev["qpos0"].dtype)
             seg["qvel0"] = jnp.asarray(qv, dev["qvel0"].dtype)
-            seg["act0"] = jnp.asarray(_data._act(meas)[n_i, np.maximum(tk - L, 0)],
-                                      dev["act0"].dtype)
-            seg["warm"] = jnp.asarray(np.minimum(tk, L), dev["warm"].dtype)
+            for k_, v in _data.activation_start(meas, n_i, tk, L).items():
+                seg[k_] = jnp.asarray(v, dev[k_].dtype)
             seg["uwin"] = jnp.asarray(meas.ctrl[n_i[:, None], win], dev["uwin"].dtype)
             p_qp, p_qv, _ = sim.predict(theta, seg)
             x = _inputs(meas, n_i, tk, qp, qv)

@@ -230,8 +230,7 @@ def chunks_of(meas: Measured, items: list, H: int, L: int, S: int, w: np.ndarray
         chunk = {
             "qpos0": meas.qpos[n_i, t_i],
             "qvel0": meas.qvel[n_i, t_i],
-            "act0": _act(meas)[n_i, np.maximum(t_i - L, 0)],
-            "warm": np.minimum(t_i, L),
+            **activation_start(meas, n_i, t_i, L),
             "uwin": meas.ctrl[n_i[:, None], win],
             "qpos_tgt": meas.qpos[n_i[:, None], tgt],
             "qvel_tgt": meas.qvel[n_i[:, None], tgt],
@@ -246,9 +245,12 @@ def chunks_of(meas: Measured, items: list, H: int, L: int, S: int, w: np.ndarray
     return chunks
 
 
-def _act(meas: Measured) -> np.ndarray:
-    """The activations of ``meas`` (``[N, T, 0]`` for a model without)."""
-    return meas.act if meas.act is not None else np.zeros(meas.qpos.shape[:2] + (0,))
+def activation_start(meas: Measured, n_i: np.ndarray, t_i: np.ndarray, L: int) -> dict:
+    """Where replays of trajectories ``n_i`` from samples ``t_i`` start their actuator
+    activations: ``act0 [S, na]``, the activation ``warm [S]`` = min(t, L) samples earlier,
+    which the replay runs up to the start (:class:`._sim.Simulator`)."""
+    act = meas.act if meas.act is not None else np.zeros(meas.qpos.shape[:2] + (0,))
+    return {"act0": act[n_i, np.maximum(t_i - L, 0)], "warm": np.minimum(t_i, L)}
 
 
 def device_chunk(chunk: dict) -> dict:

@@ -322,14 +322,18 @@ class ControlEdits:
     deadzone: np.ndarray
 
 
-def check_effects(m: mujoco.MjModel, effects: Sequence[tuple[str, str, float]]) -> None:
+def check_effects(m: mujoco.MjModel, effects: Sequence[tuple[str, str, float]]) -> list[Candidate]:
     """One line for an effect (name, target, value) that does not apply to ``m`` or whose
-    value lies below the library's bound (a negative mass, delay, damping, ...)."""
+    value lies below the library's bound (a negative mass, delay, damping, ...); else the
+    library candidate of each effect."""
     lib = build_library(m)
+    found = []
     for name, target, value in effects:
         c = lib.find(name, target)
         check(float(value) >= c.lower,
               f"{name}:{target}={float(value):g}: the value must be >= {c.lower:g} {c.unit}")
+        found.append(c)
+    return found
 
 
 def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
@@ -339,17 +343,14 @@ def apply_to_spec(spec: mujoco.MjSpec, m: mujoco.MjModel,
     unedited model, for derived inertias). Returns the control-side edits that are not
     written into the spec (deadzone always; delay unless ``native_delay``, in which case the
     actuator gets MuJoCo's own ``delay``/``nsample``)."""
-    check_effects(m, effects)
-    lib = build_library(m)
     delay = np.zeros(m.nu)
     deadzone = np.zeros(m.nu)
-    for name, target, value in effects:
-        check(name in EFFECT_NAMES, f"unknown effect {name!r}; choose one of {list(EFFECT_NAMES)}")
+    # check_effects has checked each name and target against the library (so the target's
+    # kind is the effect's) and gives the model id behind it
+    for (name, target, value), c in zip(effects, check_effects(m, effects)):
         kind, _, obj = target.partition(":")
-        check(kind == TARGET_KIND[name] and obj,
-              f"effect {name} takes a target '{TARGET_KIND[name]}:<name>', got {target!r}")
         value = float(value)
-        oid = lib.find(name, target).obj
+        oid = c.obj
         element = _spec_element(spec, m, kind, obj, oid)
         if kind == "joint":
             j = element

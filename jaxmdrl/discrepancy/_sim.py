@@ -265,7 +265,10 @@ class Simulator:
                 # act0 is the nominal activation ``warm`` samples before the start: run the
                 # activation alone (the physics restarted from the start state each step)
                 # through THIS candidate's command path up to the start, so that a delay or a
-                # dead zone also shapes the activation the segment starts with
+                # dead zone also shapes the activation the segment starts with. A whole
+                # mjx.step per timestep, so that MJX's own integrator (Euler, RK4, filterexact,
+                # actrange clamping) advances it: L n_sub more steps a segment, for models
+                # with activations only
                 def activate(act, tau):
                     d1, _ = substep(d.replace(act=act), tau)
                     return jnp.where(tau >= -warm * dtf - 0.5 * h, d1.act, act), None
