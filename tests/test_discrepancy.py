@@ -581,6 +581,125 @@ def test_a_model_that_is_not_ours_two_hidden_effects_on_unnamed_targets(tmp_path
     assert m2.actuator_gainprm[1, 0] == 40.0
 
 
+# a crank-rocker four-bar linkage (a closed chain: one connect constraint), driven at the
+# crank, links that do not collide with each other; and a free box welded to a two-link arm
+# beside a polynomially coupled joint pair and a fixed-tendon equality (every equality kind)
+FOUR_BAR = """
+<mujoco model="four-bar">
+  <option timestep="0.002"/>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <body name="crank">
+      <joint name="j_crank" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.1 0 0" size="0.01" mass="0.1"/>
+      <body name="coupler" pos="0.1 0 0">
+        <joint name="j_coupler" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0.1 0 0.25" size="0.01" mass="0.2"/>
+        <site name="c_end" pos="0.1 0 0.25"/>
+      </body>
+    </body>
+    <body name="rocker" pos="0.3 0 0">
+      <joint name="j_rocker" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 -0.1 0 0.25" size="0.01" mass="0.15"/>
+      <site name="r_end" pos="-0.1 0 0.25"/>
+    </body>
+  </worldbody>
+  <equality><connect site1="c_end" site2="r_end"/></equality>
+  <actuator><motor name="drive" joint="j_crank" ctrlrange="-0.03 0.03" ctrllimited="true"/></actuator>
+</mujoco>
+"""
+WELDED = """
+<mujoco><option timestep="0.002"/><default><geom contype="0" conaffinity="0"/></default>
+<worldbody>
+ <body name="a" pos="0 0 1"><joint name="a1" axis="0 1 0"/><joint name="a2" axis="1 0 0"/>
+  <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="0.5"/>
+  <body name="b" pos="0.3 0 0"><joint name="b1" axis="0 0 1"/>
+   <geom type="box" size="0.05 0.03 0.02" mass="0.3"/></body></body>
+ <body name="c" pos="0.3 0.2 1"><freejoint/><geom type="box" size="0.05 0.03 0.02" mass="0.3"/></body>
+ <body name="e" pos="0 1 1"><joint name="e1" axis="0 1 0"/>
+  <geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02" mass="0.2"/>
+  <body name="f" pos="0.2 0 0"><joint name="f1" axis="0 1 0"/>
+   <geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.02" mass="0.2"/></body></body>
+</worldbody>
+<tendon><fixed name="t"><joint joint="e1" coef="1"/><joint joint="f1" coef="0.5"/></fixed></tendon>
+<equality><weld body1="b" body2="c" relpose="0 0 0 1 0 0 0" torquescale="0.5"/>
+ <joint joint1="f1" joint2="e1" polycoef="0 0.5 0.3 0.1 0"/><tendon tendon1="t" polycoef="0.1 0 0 0 0"/>
+</equality>
+<actuator><motor joint="a1" ctrlrange="-1 1"/><motor joint="e1" ctrlrange="-0.5 0.5"/></actuator>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("xml", [FOUR_BAR, WELDED], ids=["four-bar", "weld"])
+def test_the_replay_steps_equality_constraints_as_mujoco_c_does(xml):
+    """MuJoCo C 4.0 adds -dJ/dt qvel to the reference acceleration of connect and weld
+    constraints; mjx.step does not (one 4 ms sample of the four-bar at up to 40 rad/s:
+    2.4 rad/s apart, median 0.08). The replay's step adds it: one sample from each native
+    state agrees with mj_step to 1e-4 rad/s (measured 1.7e-5 four-bar, 1.5e-6 weld).
+    The synthesised starts are on the constraints (random hinge angles moved onto them)."""
+    import jax
+    from mujoco import mjx
+
+    from jaxmdrl.discrepancy._engine import c_adds_velocity_product, step_fn
+
+    m = mujoco.MjModel.from_xml_string(xml)
+    data = dc.synthesize(xml, [], N=3, T=60, qpos_noise=0.0, qvel_noise=0.0, seed=1)
+    q, v, u = data["qpos"], data["qvel"], data["ctrl"]
+    d = mujoco.MjData(m)
+    for n in range(3):
+        d.qpos[:], d.qvel[:] = q[n, 0], v[n, 0]
+        mujoco.mj_forward(m, d)
+        eq = d.efc_type[:d.nefc] == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        assert np.abs(d.efc_pos[:d.nefc][eq]).max() < 1e-8
+        assert np.abs(d.efc_vel[:d.nefc][eq]).max() < 1e-8
+    mx = mjx.put_model(m)
+    n_sub = int(round(float(data["dt"]) / m.opt.timestep))
+
+    def one_sample(step):
+        @jax.jit
+        def f(q0, v0, uk):
+            dd = mjx.make_data(mx).replace(qpos=q0, qvel=v0, ctrl=uk)
+            return jax.lax.fori_loop(0, n_sub, lambda _, x: step(mx, x), dd).qvel
+        return np.array([np.abs(np.asarray(f(q[n, k], v[n, k], u[n, k])) - v[n, k + 1]).max()
+                         for n in range(3) for k in range(0, 59, 4)])
+
+    assert c_adds_velocity_product()  # MuJoCo 4.0 (pyproject); the test is about that engine
+    err_plain, err = one_sample(mjx.step), one_sample(step_fn(m))
+    assert err.max() < 1e-4, err
+    assert err_plain.max() > 100 * err.max(), (err_plain.max(), err.max())
+
+
+def test_a_closed_chain_with_hidden_damping_is_explained():
+    """A four-bar linkage with damping hidden at the rocker: named at its joint within 20 %,
+    the corrected model at the noise floor (measured 2026-12-25, 12 x 100 samples, 2-core
+    CPU, 49 s with the compile: 0.02008 for 0.02, gap 0.027 -> 0.0100, floor 0.0102; with
+    10 trajectories and half the segments the fit was as good, 0.02016, but its gap stayed
+    6 % above the floor). Through plain mjx.step the same data gave gap 0.116 and
+    'unexplained', and clean data gap 0.122, 13x its noise floor."""
+    m = mujoco.MjModel.from_xml_string(FOUR_BAR)
+    effect = ("viscous_damping", "joint:j_rocker", 0.02)
+    cfg = dataclasses.replace(CFG, sensor_noise=(1e-3, 1e-2))
+    res, _, _ = _analyse(m, "four-bar", [effect], N=12, T=100, dt=0.004, seed=0, xml=FOUR_BAR,
+                         cfg=cfg)
+    rep = res.report
+    assert rep["verdict"] == "explained", rep["rounds"]
+    assert [(e["name"], e["target"]) for e in rep["effects"]] == [effect[:2]], rep["effects"]
+    assert abs(rep["effects"][0]["value"] - effect[2]) <= 0.2 * effect[2], rep["effects"]
+    assert rep["noise_floor"]["after_at_floor"] and not rep["noise_floor"]["before_at_floor"]
+
+
+def test_a_gap_above_the_stated_noise_floor_is_not_called_no_discrepancy(cartpole):
+    """Clean data analysed with the sensor noise understated tenfold: nothing in the library
+    explains the gap, but it is far above the floor that noise would leave, so the verdict
+    is 'unexplained' (before the fix: 'no_discrepancy', because the residual is not
+    predictable from the state -- it is noise the user did not declare)."""
+    _, meas, _ = _analyse(cartpole, CARTPOLE, [], seed=5)
+    rep = dc.analyse(cartpole, meas, dataclasses.replace(CFG, sensor_noise=(1e-4, 1e-3),
+                                                         gp=False)).report
+    assert not rep["noise_floor"]["before_at_floor"], rep["noise_floor"]
+    assert rep["verdict"] == "unexplained" and rep["effects"] == [], rep["rounds"]
+
+
 @pytest.mark.parametrize("effects", [[], [("control_delay", "actuator:force", 0.04)]])
 def test_a_filtered_actuator_starts_each_replay_from_its_activation(effects):
     """With a 0.1 s filter in the actuator, replays that started from zero activation

@@ -31,7 +31,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--synthesize", action="append", default=[], metavar="EFFECT:TARGET=VALUE",
                    help="generate data with this hidden effect (repeatable), e.g. "
-                        "coulomb_friction:joint:slider=0.8; used when --data is not given")
+                        "coulomb_friction:joint:slider=0.8, or 'none' for clean data (nothing "
+                        "hidden); used when --data is not given")
     p.add_argument("--trajectories", type=int, default=20, help="--synthesize: N")
     p.add_argument("--steps", type=int, default=200, help="--synthesize: T samples")
     p.add_argument("--dt", type=float, default=None,
@@ -84,16 +85,21 @@ def run(args) -> int:
     m = _load_model(args.model)
     from jaxmdrl import discrepancy as dc
 
-    effects = [dc.parse_effect(s) for s in args.synthesize]
-    check(args.data is not None or bool(effects),
-          "give --data measured.npz, or --synthesize EFFECT:TARGET=VALUE to generate data")
+    clean = [s for s in args.synthesize if s.strip().lower() == "none"]
+    check(not clean or len(clean) == len(args.synthesize),
+          "--synthesize none (clean data) cannot be combined with hidden effects")
+    effects = [] if clean else [dc.parse_effect(s) for s in args.synthesize]
+    synth = args.data is None and bool(args.synthesize)
+    check(args.data is not None or synth,
+          "give --data measured.npz, or --synthesize EFFECT:TARGET=VALUE (or --synthesize none "
+          "for clean data) to generate data")
     only = None
     if args.effects:
         only = tuple(e.strip() for e in args.effects.split(",") if e.strip())
         for e in only:
             check(e in dc.EFFECT_NAMES,
                   f"--effects: unknown effect {e!r}; choose from {list(dc.EFFECT_NAMES)}")
-    if effects and args.data is None:
+    if synth:
         check(args.trajectories >= 2 and args.steps >= 3,
               f"--synthesize needs --trajectories >= 2 (got {args.trajectories}) and --steps >= 3 "
               f"(got {args.steps}): some trajectories are held out, and a replay needs steps")

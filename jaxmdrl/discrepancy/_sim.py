@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from jaxmdrl.discrepancy import _engine
 from jaxmdrl.discrepancy._effects import Library
 from jaxmdrl.utils import UsageError, full_precision, quiet_import_mjx, unbatched_cpu_linalg
 
@@ -154,6 +155,8 @@ class Simulator:
             raise UsageError(f"MJX cannot replay this model: {e} (the workflow replays in "
                              f"MJX; remove or replace that feature)") from None
         self.mx = mx
+        # mjx.step, or with MuJoCo C's velocity-product term of connect / weld constraints
+        step = _engine.step_fn(mp)
         nv, nu = m.nv, m.nu
         h = float(m.opt.timestep)
         c = lib.candidates
@@ -254,7 +257,7 @@ class Simulator:
                     stop = mdiag * vfree / h
                     frc = -jnp.sign(stop) * jnp.minimum(jnp.abs(stop), fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
-                return mjx.step(mm, d), None
+                return step(mm, d), None
 
             def sample(d, k):
                 taus = k * dtf + jnp.arange(n_sub) * h

@@ -75,6 +75,50 @@ def _edited_model(model, effects, native_delay=False):
     return m0, spec.compile(), edits
 
 
+def _equality_rows(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+    """(Jacobian [r, nv], violation [r]) of the active equality constraints at ``d.qpos``."""
+    mujoco.mj_forward(m, d)
+    nefc = int(d.nefc)
+    rows = d.efc_type[:nefc] == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    J = np.zeros((nefc, m.nv))
+    if mujoco.mj_isSparse(m):
+        mujoco.mju_sparse2dense(J, d.efc_J, d.efc_J_rownnz, d.efc_J_rowadr, d.efc_J_colind)
+    else:
+        J[:] = np.asarray(d.efc_J[:nefc * m.nv]).reshape(nefc, m.nv)
+    return J[rows], np.asarray(d.efc_pos[:nefc])[rows]
+
+
+def _random_start(rng: np.random.Generator, m: mujoco.MjModel, d: mujoco.MjData,
+                  tries: int = 50) -> None:
+    """Hinges uniform in [-pi, pi), the rest at qpos0; on a model with equality constraints
+    (closed chains, welds, coupled joints) the draw is moved onto them by Gauss-Newton steps
+    (``mj_integratePos``), and redrawn when it cannot reach them: a start that violates a
+    loop closure would snap shut in the first steps, a motion no real robot makes."""
+    hinges = [m.jnt_qposadr[j] for j in range(m.njnt)
+              if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    q0 = d.qpos.copy()
+    for _ in range(tries):
+        d.qpos[:] = q0
+        d.qpos[hinges] = rng.uniform(-np.pi, np.pi, len(hinges))
+        if not m.eq_active0.any():
+            return
+        for _ in range(50):
+            J, viol = _equality_rows(m, d)
+            if viol.size == 0 or np.abs(viol).max() < 1e-10:
+                return
+            mujoco.mj_integratePos(m, d.qpos, -np.linalg.lstsq(J, viol, rcond=None)[0], 1.0)
+    raise ValueError(f"no random start satisfies the model's equality constraints in {tries} "
+                     "draws: give qpos_init [N, nq] (states on the constraints)")
+
+
+def _project_velocity(m: mujoco.MjModel, d: mujoco.MjData) -> None:
+    """Removes the part of ``d.qvel`` that would break the active equality constraints."""
+    if m.eq_active0.any():
+        J, _ = _equality_rows(m, d)
+        if J.size:
+            d.qvel[:] -= np.linalg.pinv(J) @ (J @ d.qvel)
+
+
 def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 20, T: int = 200,
                dt: float | None = None, qpos_noise: float = 1e-3, qvel_noise: float = 1e-2,
                seed: int = 0, ctrl: np.ndarray | None = None, qpos_init: np.ndarray | None = None,
@@ -85,7 +129,8 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
     ``model``: an MJCF path, an XML string or an ``MjSpec``. ``dt`` (s): sampling period,
     a multiple of the timestep (default: 2 timesteps). Initial states: ``qpos_init
     [N,nq]``/``qvel_init [N,nv]`` or random (hinges uniform in [-pi, pi), slides and free
-    joints at the model's qpos0, velocities ~ N(0, 0.5^2)); ``settle_s`` seconds of zero
+    joints at the model's qpos0, velocities ~ N(0, 0.5^2); both moved onto the model's
+    equality constraints when it has any); ``settle_s`` seconds of zero
     command are run first (for robots standing on a floor; actuator activations then
     restart from zero, as :func:`._data.activations` assumes). Returns the ``.npz`` dict
     (``qpos, qvel, ctrl, dt``) plus ``clean_qpos``, ``clean_qvel`` (noise-free).
@@ -112,13 +157,13 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
         if qpos_init is not None:
             d.qpos[:] = qpos_init[n]
         else:
-            for j in range(m.njnt):
-                if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE):
-                    d.qpos[m.jnt_qposadr[j]] = rng.uniform(-np.pi, np.pi)
+            _random_start(rng, m, d)
         if qvel_init is not None:
             d.qvel[:] = qvel_init[n]
         elif settle_s == 0:
             d.qvel[:] = rng.normal(0, 0.5, m.nv)
+            if qpos_init is None:
+                _project_velocity(m, d)
         if settle_s > 0:
             d.ctrl[:] = ctrl[n, 0] if m.actuator_biastype.any() else 0.0
             for _ in range(int(settle_s / h)):

@@ -26,7 +26,9 @@
    closes most of the raw gap. Otherwise, if the H-step residual is predictable from the
    state and command on held-out data (random-feature ridge regression, R^2 above
    ``predictable_r2``), ``unexplained`` (effects that helped only in part are listed as
-   ``partial_effects``, not claimed), and a GP is fitted to the residual; if not,
+   ``partial_effects``, not claimed), and a GP is fitted to the residual; the same when the
+   sensor noise is stated and the nominal model's held-out gap is above its noise floor
+   (a gap the noise cannot explain is a discrepancy, predictable or not); if neither,
    ``no_discrepancy``.
 """
 
@@ -369,7 +371,8 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     partial = []
     if chosen and (closed >= cfg0.explained_fraction or floor_explains):
         verdict = "explained"
-    elif chosen or r2_before > cfg0.predictable_r2:
+    elif (chosen or r2_before > cfg0.predictable_r2
+          or (floor is not None and not floor.at_floor(float(np.mean(e0))))):
         verdict = "unexplained"
         partial, effects_out = effects_out, []
     else:
