@@ -669,6 +669,24 @@ def test_the_replay_steps_equality_constraints_as_mujoco_c_does(xml):
     assert err_plain.max() > 100 * err.max(), (err_plain.max(), err.max())
 
 
+def test_random_starts_respect_joint_limits():
+    """synthesize drew every hinge in [-pi, pi): brax's hopper started up to 2.9 rad past its
+    joint limits and snapped back at 30-60 rad/s. Limited hinges are now drawn in their
+    range (unlimited ones as before) and a limited slide is clipped
+    into its range."""
+    xml = """<mujoco><compiler angle="radian"/><worldbody>
+      <body><joint name="rail" type="slide" axis="1 0 0" range="0.2 0.4" limited="true"/>
+       <geom type="box" size="0.05 0.05 0.05" mass="1"/>
+       <body><joint name="free" axis="0 1 0"/><geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.02" mass="0.1"/>
+        <body pos="0 0 -0.3"><joint name="knee" axis="0 1 0" range="-0.5 1.0" limited="true"/>
+         <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.02" mass="0.1"/></body></body></body>
+      </worldbody><actuator><motor joint="knee" ctrlrange="-1 1"/></actuator></mujoco>"""
+    q0 = dc.synthesize(xml, [], N=200, T=2, qpos_noise=0.0, qvel_noise=0.0, seed=0)["qpos"][:, 0]
+    np.testing.assert_array_equal(q0[:, 0], 0.2)
+    assert -0.5 <= q0[:, 2].min() < -0.45 and 0.95 < q0[:, 2].max() <= 1.0
+    assert q0[:, 1].min() < -3.0 and q0[:, 1].max() > 3.0
+
+
 def test_a_closed_chain_with_hidden_damping_is_explained():
     """A four-bar linkage with damping hidden at the rocker: named at its joint within 20 %,
     the corrected model at the noise floor (measured 2026-12-25, 12 x 100 samples, 2-core

@@ -90,16 +90,25 @@ def _equality_rows(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.
 
 def _random_start(rng: np.random.Generator, m: mujoco.MjModel, d: mujoco.MjData,
                   tries: int = 50) -> None:
-    """Hinges uniform in [-pi, pi), the rest at qpos0; on a model with equality constraints
-    (closed chains, welds, coupled joints) the draw is moved onto them by Gauss-Newton steps
+    """Hinges uniform in [-pi, pi), or in their range where limited; the rest at qpos0
+    (a limited slide clipped into its range). On a model with equality constraints (closed
+    chains, welds, coupled joints) the draw is moved onto them by Gauss-Newton steps
     (``mj_integratePos``), and redrawn when it cannot reach them: a start that violates a
-    loop closure would snap shut in the first steps, a motion no real robot makes."""
-    hinges = [m.jnt_qposadr[j] for j in range(m.njnt)
-              if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    loop closure or a joint limit would snap back in the first steps, a motion no real
+    robot makes."""
+    hinge = [j for j in range(m.njnt) if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    adr = m.jnt_qposadr[hinge]
+    lim = m.jnt_limited[hinge].astype(bool)
+    lo = np.where(lim, m.jnt_range[hinge, 0], -np.pi)
+    hi = np.where(lim, m.jnt_range[hinge, 1], np.pi)
     q0 = d.qpos.copy()
+    for j in range(m.njnt):
+        if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE) and m.jnt_limited[j]:
+            a = m.jnt_qposadr[j]
+            q0[a] = np.clip(q0[a], *m.jnt_range[j])
     for _ in range(tries):
         d.qpos[:] = q0
-        d.qpos[hinges] = rng.uniform(-np.pi, np.pi, len(hinges))
+        d.qpos[adr] = lo + (hi - lo) * rng.uniform(0.0, 1.0, len(adr))
         if not m.eq_active0.any():
             return
         for _ in range(50):
@@ -128,10 +137,10 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
 
     ``model``: an MJCF path, an XML string or an ``MjSpec``. ``dt`` (s): sampling period,
     a multiple of the timestep (default: 2 timesteps). Initial states: ``qpos_init
-    [N,nq]``/``qvel_init [N,nv]`` or random (hinges uniform in [-pi, pi), slides and free
-    joints at the model's qpos0, velocities ~ N(0, 0.5^2); both moved onto the model's
-    equality constraints when it has any); ``settle_s`` seconds of zero
-    command are run first (for robots standing on a floor; actuator activations then
+    [N,nq]``/``qvel_init [N,nv]`` or random (hinges uniform in [-pi, pi), or in their range
+    where limited; slides and free joints at the model's qpos0; velocities ~ N(0, 0.5^2);
+    both moved onto the model's equality constraints when it has any, see
+    :func:`_random_start`); ``settle_s`` seconds of zero command are run first (for robots standing on a floor; actuator activations then
     restart from zero, as :func:`._data.activations` assumes). Returns the ``.npz`` dict
     (``qpos, qvel, ctrl, dt``) plus ``clean_qpos``, ``clean_qvel`` (noise-free).
     """
