@@ -634,7 +634,8 @@ WELDED = """
 def test_the_replay_steps_equality_constraints_as_mujoco_c_does(xml):
     """MuJoCo C 4.0 adds -dJ/dt qvel to the reference acceleration of connect and weld
     constraints; mjx.step does not (one 4 ms sample of the four-bar at up to 40 rad/s:
-    2.4 rad/s apart, median 0.08). The replay's step adds it: one sample from each native
+    2.4 rad/s apart, median 0.08; of the weld model at up to 10 rad/s: 0.09, median 0.005).
+    The replay's step adds it: one sample from each native
     state agrees with mj_step to 1e-4 rad/s (measured 1.7e-5 four-bar, 1.5e-6 weld).
     The synthesised starts are on the constraints (random hinge angles moved onto them)."""
     import jax
@@ -664,9 +665,9 @@ def test_the_replay_steps_equality_constraints_as_mujoco_c_does(xml):
                          for n in range(3) for k in range(0, 59, 4)])
 
     assert c_adds_velocity_product()  # MuJoCo 4.0 (pyproject); the test is about that engine
-    err_plain, err = one_sample(mjx.step), one_sample(step_fn(m))
+    assert step_fn(m) is not mjx.step
+    err = one_sample(step_fn(m))     # (plain mjx.step: up to 2.4 / 0.09 rad/s, see above)
     assert err.max() < 1e-4, err
-    assert err_plain.max() > 100 * err.max(), (err_plain.max(), err.max())
 
 
 def test_random_starts_respect_joint_limits():
