@@ -33,7 +33,7 @@ time (``compile_s`` = first run - a repeat of the same case). There is no peer t
 names effects (MuJoCo's ``mujoco.sysid`` only fits declared parameters), so
 ``peer`` is null.
 
-    python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot[,hexapod]]
+    python bench/discrepancy.py [--quick] [--json out.json] [--models cartpole,pendubot[,hexapod][,foreign]]
                                 [--noise QPOS QVEL] [--floors [--horizons 5,10,20]]
 """
 
@@ -102,6 +102,37 @@ CASES = {
     ]},
 }
 QUICK = {"cartpole": [0, 3, 7, 12, 15], "pendubot": [6], "hexapod": [1]}
+
+
+def _brax_asset(name: str) -> str:
+    import brax
+
+    return os.path.join(os.path.dirname(brax.__file__), "envs", "assets", name)
+
+
+# --models foreign: models not written for jaxmdrl (brax's MJCF assets, whose reacher has
+# unnamed motors; the test suite's four-bar linkage, a closed chain), sampled at 2 model
+# timesteps, with the default sensor noise; targets by the models' own names (or ids)
+FOREIGN = {
+    "brax-inverted_double_pendulum": {
+        "path": lambda: _brax_asset("inverted_double_pendulum.xml"), "N": 12, "T": 100,
+        "cases": [[], [("viscous_damping", "joint:hinge2", 0.3)]]},
+    "brax-reacher": {
+        "path": lambda: _brax_asset("reacher.xml"), "N": 12, "T": 100,
+        "cases": [[("actuator_gain", "actuator:actuator0", 0.7)],
+                  [("coulomb_friction", "joint:joint1", 20.0)]]},
+    "brax-hopper": {
+        "path": lambda: _brax_asset("hopper.xml"), "N": 12, "T": 100,
+        "cases": [[("actuator_gain", "actuator:actuator1", 0.7)]]},
+    "four-bar": {
+        "path": lambda: os.path.join(os.path.dirname(__file__), "..", "tests", "models",
+                                     "four_bar.xml"), "N": 12, "T": 100,
+        "cases": [[], [("viscous_damping", "joint:j_rocker", 0.02)]]},
+    "brax-humanoid": {
+        "path": lambda: _brax_asset("humanoid.xml"), "N": 10, "T": 60,
+        "cases": [[("actuator_gain", "actuator:left_knee", 0.7)]]},
+}
+QUICK.update({"four-bar": [1], "brax-inverted_double_pendulum": [1]})
 
 
 def oracle_gap(res, effects) -> float | None:
@@ -250,7 +281,8 @@ def main():
     p = parser(__doc__.split("\n")[0])
     # hexapod: opt in (about 4 min per case on a 2-core CPU: 24 dofs, contacts, grid probes)
     p.add_argument("--models", default="cartpole,pendubot",
-                   help="comma list of cartpole, pendubot, hexapod")
+                   help="comma list of cartpole, pendubot, hexapod, foreign (models not "
+                        "written for jaxmdrl: brax's assets and a four-bar linkage)")
     p.add_argument("--cases", default=None,
                    help="comma list of case indices to run (in this order), e.g. 2,3,1,0")
     p.add_argument("--trajectories", type=int, default=20)
@@ -267,16 +299,21 @@ def main():
     tag = "" if stated else " [noise-free]"
     rec = Recorder("discrepancy", args.quick, peers=("mujoco", "mujoco-mjx"))
     matrix = []
+    names = []
     for name in args.models.split(","):
-        path = os.path.join(ASSETS, f"{name}.xml")
+        names += list(FOREIGN) if name == "foreign" else [name]
+    for name in names:
+        if name not in CASES and name not in FOREIGN:
+            p.error(f"--models: unknown model {name!r}; choose from {list(CASES) + ['foreign']}")
+        spec = CASES.get(name) or FOREIGN[name]
+        path = spec["path"]() if "path" in spec else os.path.join(ASSETS, f"{name}.xml")
         if not os.path.exists(path):
             print(f"[discrepancy] {path} missing; skipping {name}")
             continue
         with open(path) as f:
             xml = f.read()
         m = mujoco.MjModel.from_xml_string(xml)
-        spec = CASES[name]
-        idx = QUICK[name] if args.quick else range(len(spec["cases"]))
+        idx = QUICK.get(name, []) if args.quick else range(len(spec["cases"]))
         if args.cases:
             idx = [int(i) for i in args.cases.split(",")]
         first = True
@@ -294,8 +331,8 @@ def main():
                     print(f"    {name}/{label} H={H} {src:<45} gap_before {gb:.4f} oracle {go:.4f} "
                           f"(shrink {1 - go / gb:.0%})", flush=True)
                 continue
-            data = synth(name, effects, spec["dt"], spec.get("N", args.trajectories), args.steps,
-                         seed=1 + i, xml=xml, noise=noise)
+            data = synth(name, effects, spec.get("dt"), spec.get("N", args.trajectories),
+                         spec.get("T", args.steps), seed=1 + i, xml=xml, noise=noise)
             meas = dc.validate(data, m)
             cfg = dc.DiscrepancyConfig(**spec.get("config", {}), sensor_noise=stated)
             t0, c0 = time.perf_counter(), time.process_time()

@@ -584,30 +584,8 @@ def test_a_model_that_is_not_ours_two_hidden_effects_on_unnamed_targets(tmp_path
 # a crank-rocker four-bar linkage (a closed chain: one connect constraint), driven at the
 # crank, links that do not collide with each other; and a free box welded to a two-link arm
 # beside a polynomially coupled joint pair and a fixed-tendon equality (every equality kind)
-FOUR_BAR = """
-<mujoco model="four-bar">
-  <option timestep="0.002"/>
-  <default><geom contype="0" conaffinity="0"/></default>
-  <worldbody>
-    <body name="crank">
-      <joint name="j_crank" type="hinge" axis="0 1 0"/>
-      <geom type="capsule" fromto="0 0 0 0.1 0 0" size="0.01" mass="0.1"/>
-      <body name="coupler" pos="0.1 0 0">
-        <joint name="j_coupler" type="hinge" axis="0 1 0"/>
-        <geom type="capsule" fromto="0 0 0 0.1 0 0.25" size="0.01" mass="0.2"/>
-        <site name="c_end" pos="0.1 0 0.25"/>
-      </body>
-    </body>
-    <body name="rocker" pos="0.3 0 0">
-      <joint name="j_rocker" type="hinge" axis="0 1 0"/>
-      <geom type="capsule" fromto="0 0 0 -0.1 0 0.25" size="0.01" mass="0.15"/>
-      <site name="r_end" pos="-0.1 0 0.25"/>
-    </body>
-  </worldbody>
-  <equality><connect site1="c_end" site2="r_end"/></equality>
-  <actuator><motor name="drive" joint="j_crank" ctrlrange="-0.03 0.03" ctrllimited="true"/></actuator>
-</mujoco>
-"""
+with open(os.path.join(os.path.dirname(__file__), "models", "four_bar.xml")) as _f:
+    FOUR_BAR = _f.read()  # also run by bench/discrepancy.py --models foreign
 WELDED = """
 <mujoco><option timestep="0.002"/><default><geom contype="0" conaffinity="0"/></default>
 <worldbody>
