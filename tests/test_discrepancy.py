@@ -648,6 +648,18 @@ def test_the_replay_steps_equality_constraints_as_mujoco_c_does(xml):
     assert err.max() < 1e-4, err
 
 
+def test_a_closed_chain_under_rk4_is_refused_in_one_line():
+    """The replay adds the velocity-product term only with the Euler and implicitfast
+    integrators (its own forward pass; MJX's RK4 calls MJX's forward): RK4 is refused with
+    the integrators that work, before anything is compiled."""
+    from jaxmdrl.discrepancy._engine import step_fn
+
+    m = mujoco.MjModel.from_xml_string(FOUR_BAR.replace('timestep="0.002"',
+                                                        'timestep="0.002" integrator="RK4"'))
+    with pytest.raises(UsageError, match="RK4 integrator.*Euler or implicitfast"):
+        step_fn(m)
+
+
 def test_random_starts_respect_joint_limits():
     """synthesize drew every hinge in [-pi, pi): brax's hopper started up to 2.9 rad past its
     joint limits and snapped back at 30-60 rad/s. Limited hinges are now drawn in their

@@ -4,9 +4,9 @@ The data a replay is compared with come from a real robot or from MuJoCo C, not 
 MuJoCo 4.0's C engine gives the reference acceleration of connect and weld constraints
 the velocity-product term of the constraint's second derivative, ``-dJ/dt qvel``, so that
 a closed chain (a four-bar linkage, a parallel leg) stays closed at speed; MJX 3.17's
-``mjx.step`` leaves it out. On a four-bar crank turning at 20-30 rad/s the two engines
-then differ by up to 2.7 rad/s after one 4 ms sample from the same state, so a replay
-through plain MJX shows a "discrepancy" that neither the robot nor the model has.
+``mjx.step`` leaves it out. On a four-bar linkage moving at 20-40 rad/s the two engines
+then differ by up to 2.4 rad/s (median 0.08) after one 4 ms sample from the same state, so
+a replay through plain MJX shows a "discrepancy" that neither the robot nor the model has.
 
 :func:`step_fn` returns ``mjx.step`` for every model without connect or weld constraints
 (and where the installed MuJoCo does not add the term, :func:`c_adds_velocity_product`),

@@ -140,8 +140,9 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
     [N,nq]``/``qvel_init [N,nv]`` or random (hinges uniform in [-pi, pi), or in their range
     where limited; slides and free joints at the model's qpos0; velocities ~ N(0, 0.5^2);
     both moved onto the model's equality constraints when it has any, see
-    :func:`_random_start`); ``settle_s`` seconds of zero command are run first (for robots standing on a floor; actuator activations then
-    restart from zero, as :func:`._data.activations` assumes). Returns the ``.npz`` dict
+    :func:`_random_start`); ``settle_s`` seconds of zero command are run first (for robots
+    standing on a floor; actuator activations then restart from zero, as
+    :func:`._data.activations` assumes). Returns the ``.npz`` dict
     (``qpos, qvel, ctrl, dt``) plus ``clean_qpos``, ``clean_qvel`` (noise-free).
     """
     rng = np.random.default_rng(seed)
@@ -171,8 +172,7 @@ def synthesize(model, effects: Sequence[tuple[str, str, float]] = (), N: int = 2
             d.qvel[:] = qvel_init[n]
         elif settle_s == 0:
             d.qvel[:] = rng.normal(0, 0.5, m.nv)
-            if qpos_init is None:
-                _project_velocity(m, d)
+            _project_velocity(m, d)
         if settle_s > 0:
             d.ctrl[:] = ctrl[n, 0] if m.actuator_biastype.any() else 0.0
             for _ in range(int(settle_s / h)):
