@@ -58,9 +58,10 @@ import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAXMDRL_SMALL", "1")
-# on a GPU, each worker would take 75 % of the card's memory when JAX starts (its default):
-# the second worker's programs then fail to allocate (one H100, -n 8, 2026-12-25: 24 of 40
-# tests of test_discrepancy.py failed; with this, 40 passed). No effect on a CPU.
+# on a GPU, each worker would take 75 % of the card's memory when JAX starts (its default),
+# which several workers cannot all have (one H100, -n 8, 2026-12-25: 24 of 40 tests of
+# test_discrepancy.py failed with JaxRuntimeError; with this variable set to false in the
+# environment, 40 passed). No effect on a CPU.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
