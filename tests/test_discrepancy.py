@@ -116,6 +116,15 @@ def test_cli_refuses_bad_file_with_one_line(tmp_path, capsys):
                          "--no-progress", *bad])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and says in err[0], (bad, err)
+    # --synthesize none: clean data, on its own only (taken as a request to synthesise: the
+    # synthesis settings are checked)
+    for synth, says in ((["none", "armature:joint:slider=0.1"], "cannot be combined"),
+                        (["none"], "--synthesize needs --trajectories >= 2 (got 1)")):
+        code = cli_main(["discrepancy", "--model", CARTPOLE, "--out", str(tmp_path / "o"),
+                         "--trajectories", "1", "--no-progress",
+                         *[a for s in synth for a in ("--synthesize", s)]])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and says in err[0], (synth, err)
 
 
 def test_a_model_mjx_cannot_replay_is_refused_in_one_line(tmp_path, capsys):
