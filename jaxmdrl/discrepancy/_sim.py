@@ -239,7 +239,7 @@ class Simulator:
 
             d = mjx.make_data(mm).replace(qpos=qpos0, qvel=qvel0, act=act0)
 
-            def substep(d, tau):
+            def substep(d, tau, advance=step):
                 lo = tau - delay
                 u = (interp(lo + h) - interp(lo)) / h
                 u = jnp.sign(u) * jnp.maximum(jnp.abs(u) - dz, 0.0)
@@ -257,7 +257,7 @@ class Simulator:
                     stop = mdiag * vfree / h
                     frc = -jnp.sign(stop) * jnp.minimum(jnp.abs(stop), fric)
                 d = d.replace(ctrl=u, qfrc_applied=frc)
-                return step(mm, d), None
+                return advance(mm, d), None
 
             def sample(d, k):
                 taus = k * dtf + jnp.arange(n_sub) * h
@@ -271,9 +271,11 @@ class Simulator:
                 # dead zone also shapes the activation the segment starts with. A whole
                 # mjx.step per timestep, so that MJX's own integrator (Euler, RK4, filterexact,
                 # actrange clamping) advances it: L n_sub more steps a segment, for models
-                # with activations only
+                # with activations only. Plain mjx.step even where ``step`` adds the
+                # equality constraints' velocity-product term: only the activation is kept,
+                # and it does not depend on constraint forces
                 def activate(act, tau):
-                    d1, _ = substep(d.replace(act=act), tau)
+                    d1, _ = substep(d.replace(act=act), tau, advance=mjx.step)
                     return jnp.where(tau >= -warm * dtf - 0.5 * h, d1.act, act), None
 
                 taus = (jnp.arange(L * n_sub) - L * n_sub) * h

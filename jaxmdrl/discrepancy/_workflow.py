@@ -222,7 +222,8 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
     # 1. replay at nominal
     say("replaying the nominal model")
     e0, r0_held = _heldout_errors(sim, theta0, he_chunks)
-    gap_before = float(np.sqrt(np.mean(e0)))
+    mse_before = float(np.mean(e0))
+    gap_before = float(np.sqrt(mse_before))
     # one-step residuals on all segments (localisation)
     starts, ar = [], []
     for ch, dev in tr_chunks + he_chunks:
@@ -324,7 +325,8 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
 
     # 5. verdict
     e_after, r_after_held = _heldout_errors(sim, theta, he_chunks)
-    gap_after = float(np.sqrt(np.mean(e_after)))
+    mse_after = float(np.mean(e_after))
+    gap_after = float(np.sqrt(mse_after))
     closed = 1.0 - gap_after / max(gap_before, 1e-300)
     X_tr = _features(meas, tr_chunks, H, eps)
     X_he = _features(meas, he_chunks, H, eps)
@@ -366,13 +368,13 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
         # Bonferroni over those
         n_tested = max(sum(len(r["fits"]) for r in rounds), 1)
         paired["candidates_compared"] = n_tested
-        floor_explains = bool(floor.at_floor(float(np.mean(e_after)))
+        floor_explains = bool(floor.at_floor(mse_after)
                               and paired["p_value"] < cfg0.floor_p_value / n_tested)
     partial = []
     if chosen and (closed >= cfg0.explained_fraction or floor_explains):
         verdict = "explained"
     elif (chosen or r2_before > cfg0.predictable_r2
-          or (floor is not None and not floor.at_floor(float(np.mean(e0))))):
+          or (floor is not None and not floor.at_floor(mse_before))):
         verdict = "unexplained"
         partial, effects_out = effects_out, []
     else:
@@ -407,10 +409,10 @@ def analyse(m: mujoco.MjModel, meas: _data.Measured, config: DiscrepancyConfig =
             "replicates": len(floor.mse),
             "gap_floor": floor.gap,
             "gap_floor_upper": float(np.sqrt(floor.upper)),
-            "after_at_floor": floor.at_floor(float(np.mean(e_after))),
-            "before_at_floor": floor.at_floor(float(np.mean(e0))),
-            "gap_above_floor": {"before": floor.above(float(np.mean(e0))),
-                                "after": floor.above(float(np.mean(e_after)))},
+            "after_at_floor": floor.at_floor(mse_after),
+            "before_at_floor": floor.at_floor(mse_before),
+            "gap_above_floor": {"before": floor.above(mse_before),
+                                "after": floor.above(mse_after)},
             "paired_improvement": paired,
             "definition": ("held-out gap of the corrected model on its own simulated data with the "
                            "stated sensor noise (parametric bootstrap, MJX); *_at_floor: the "
